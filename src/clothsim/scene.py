@@ -1,0 +1,499 @@
+"""Scenes: dataclasses, TOML loading and validation.
+
+A scene is plain data. `load_scene` reads a TOML file, `Scene.from_dict` validates a dict of the
+same shape (the TOML tables), and `Scene.to_dict` gives it back, so a scene built in Python, one
+read from a file and one stored in a result all pass the same checks. Every problem is reported as
+a `SceneError` that names the file, the key, the value and what is allowed.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, fields
+from enum import Enum
+from pathlib import Path
+from typing import Any
+
+from clothsim.materials import MATERIAL_PRESETS, Material
+
+__all__ = [
+    "SceneError",
+    "SolverName",
+    "Precision",
+    "ClothShape",
+    "SimulationSettings",
+    "ClothSpec",
+    "SphereSpec",
+    "PlaneSpec",
+    "OutputSettings",
+    "Scene",
+    "load_scene",
+    "grid_pin_names",
+]
+
+
+class SceneError(ValueError):
+    """A scene (file, dict or dataclass) is invalid; the message says where, what and what is allowed."""
+
+
+class SolverName(str, Enum):
+    """Solvers selectable with `[simulation] solver`."""
+
+    XPBD = "xpbd"
+    MASS_SPRING = "mass-spring"
+
+
+class Precision(str, Enum):
+    """Floating-point type of the simulation state."""
+
+    FLOAT32 = "float32"
+    FLOAT64 = "float64"
+
+
+class ClothShape(str, Enum):
+    GRID = "grid"
+    MESH = "mesh"
+
+
+# --------------------------------------------------------------------------------------------
+# A small schema: each key has a parser that returns the value or raises _Bad(allowed).
+
+
+class _Bad(Exception):
+    def __init__(self, allowed: str):
+        self.allowed = allowed
+
+
+_REQUIRED = object()
+
+
+def _number(x: Any) -> float:
+    if isinstance(x, bool) or not isinstance(x, (int, float)):
+        raise _Bad("a number")
+    if not math.isfinite(x):
+        raise _Bad("a finite number")
+    return float(x)
+
+
+def _positive(x: Any) -> float:
+    x = _number(x)
+    if x <= 0:
+        raise _Bad("a number > 0")
+    return x
+
+
+def _nonnegative(x: Any) -> float:
+    x = _number(x)
+    if x < 0:
+        raise _Bad("a number >= 0")
+    return x
+
+
+def _integer(minimum: int) -> Callable[[Any], int]:
+    def parse(x: Any) -> int:
+        if isinstance(x, bool) or not isinstance(x, int) or x < minimum:
+            raise _Bad(f"an integer >= {minimum}")
+        return int(x)
+
+    return parse
+
+
+def _vector(n: int, item: Callable[[Any], Any] = _number, what: str = "numbers") -> Callable:
+    def parse(x: Any) -> tuple:
+        if not isinstance(x, (list, tuple)) or len(x) != n:
+            raise _Bad(f"a list of {n} {what}")
+        try:
+            return tuple(item(v) for v in x)
+        except _Bad:
+            raise _Bad(f"a list of {n} {what}") from None
+
+    return parse
+
+
+def _unit_vector(x: Any) -> tuple[float, float, float]:
+    v = _vector(3)(x)
+    norm = math.sqrt(sum(c * c for c in v))
+    if norm < 1e-12:
+        raise _Bad("a non-zero vector of 3 numbers")
+    return tuple(c / norm for c in v)
+
+
+def _enum(enum: type[Enum]) -> Callable[[Any], Enum]:
+    def parse(x: Any) -> Enum:
+        try:
+            return enum(x)
+        except ValueError:
+            raise _Bad("one of " + ", ".join(f'"{e.value}"' for e in enum)) from None
+
+    return parse
+
+
+def _string(x: Any) -> str:
+    if not isinstance(x, str) or not x:
+        raise _Bad("a non-empty string")
+    return x
+
+
+def _material_name(x: Any) -> str:
+    if x not in MATERIAL_PRESETS:
+        raise _Bad("one of " + ", ".join(f'"{m}"' for m in MATERIAL_PRESETS))
+    return x
+
+
+def _pin_list(x: Any) -> tuple:
+    if not isinstance(x, (list, tuple)):
+        raise _Bad('a list of vertex indices (integers >= 0) or names such as "corner-x0z0"')
+    out = []
+    for v in x:
+        if isinstance(v, bool) or not isinstance(v, (int, str)) or (isinstance(v, int) and v < 0):
+            raise _Bad('a list of vertex indices (integers >= 0) or names such as "corner-x0z0"')
+        out.append(v)
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class _Key:
+    name: str
+    parse: Callable[[Any], Any]
+    default: Any = _REQUIRED
+
+
+def _read_table(raw: Any, keys: list[_Key], where: str, origin: str) -> dict[str, Any]:
+    """Parse one table: every known key checked, unknown keys rejected, defaults filled in."""
+    if not isinstance(raw, Mapping):
+        raise SceneError(f"{origin}: {where} must be a table, got {raw!r}")
+    known = {k.name: k for k in keys}
+    for name in raw:
+        if name not in known:
+            raise SceneError(
+                f"{origin}: {where} has unknown key {name!r}; allowed keys: {', '.join(known)}"
+            )
+    out = {}
+    for key in keys:
+        if key.name in raw:
+            value = raw[key.name]
+            try:
+                out[key.name] = key.parse(value)
+            except _Bad as bad:
+                raise SceneError(
+                    f"{origin}: {where} {key.name} = {value!r}: must be {bad.allowed}"
+                ) from None
+        elif key.default is _REQUIRED:
+            raise SceneError(f"{origin}: {where} is missing the required key {key.name!r}")
+        else:
+            out[key.name] = key.default
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# The scene's dataclasses. Field names are the TOML keys.
+
+
+@dataclass(frozen=True)
+class SimulationSettings:
+    """`[simulation]`: time, gravity and solver.
+
+    Attributes:
+        duration: simulated time [s].
+        fps: frames per second written to the result.
+        substeps: solver steps per frame; None lets the solver choose (see each solver's
+            `default_substeps`).
+        gravity: gravitational acceleration [m/s^2].
+        solver: "xpbd" (default) or "mass-spring".
+        precision: "float32" (default) or "float64" state.
+    """
+
+    duration: float = 2.0
+    fps: int = 30
+    substeps: int | None = None
+    gravity: tuple[float, float, float] = (0.0, -9.81, 0.0)
+    solver: SolverName = SolverName.XPBD
+    precision: Precision = Precision.FLOAT32
+
+    @property
+    def frame_count(self) -> int:
+        """Number of frames after the initial one (frame 0 is the start state)."""
+        return max(1, round(self.duration * self.fps))
+
+
+_MATERIAL_KEYS = [f.name for f in fields(Material)]
+
+
+@dataclass(frozen=True)
+class ClothSpec:
+    """`[cloth]`: the cloth's shape, material and pins.
+
+    Attributes:
+        shape: "grid" (a rectangle in the plane y = center.y) or "mesh" (an OBJ file).
+        size: grid extent along x and z [m].
+        resolution: grid vertices along x and z.
+        center: grid centre [m].
+        mesh: OBJ path for shape = "mesh" (relative paths are relative to the scene file).
+        translate: offset added to the mesh's vertices [m].
+        velocity: initial velocity of every vertex [m/s].
+        material: preset name; `overrides` replaces single fields of it.
+        overrides: material fields given in the scene (density, stretch_stiffness, ...).
+        pinned: vertex indices, or grid names ("corner-x0z0", "edge-x1", ...).
+    """
+
+    shape: ClothShape = ClothShape.GRID
+    size: tuple[float, float] = (1.0, 1.0)
+    resolution: tuple[int, int] = (64, 64)
+    center: tuple[float, float, float] = (0.0, 0.6, 0.0)
+    mesh: str | None = None
+    translate: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    material: str = "cotton"
+    overrides: Mapping[str, float] = field(default_factory=dict)
+    pinned: tuple = ()
+
+    def resolved_material(self) -> Material:
+        return MATERIAL_PRESETS[self.material].with_overrides(**dict(self.overrides))
+
+
+@dataclass(frozen=True)
+class SphereSpec:
+    """`[[colliders]] shape = "sphere"`: centre [m], radius [m], Coulomb friction coefficient."""
+
+    center: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    radius: float = 0.3
+    friction: float = 0.4
+    shape: str = "sphere"
+
+
+@dataclass(frozen=True)
+class PlaneSpec:
+    """`[[colliders]] shape = "plane"`: a point on it [m], the unit normal pointing to the free side."""
+
+    point: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    normal: tuple[float, float, float] = (0.0, 1.0, 0.0)
+    friction: float = 0.5
+    shape: str = "plane"
+
+
+@dataclass(frozen=True)
+class OutputSettings:
+    """`[output]`: where `run` writes the result (relative to the working directory)."""
+
+    directory: str = "out/scene"
+
+
+_SIMULATION_KEYS = [
+    _Key("duration", _positive, 2.0),
+    _Key("fps", _integer(1), 30),
+    _Key("substeps", _integer(1), None),
+    _Key("gravity", _vector(3), (0.0, -9.81, 0.0)),
+    _Key("solver", _enum(SolverName), SolverName.XPBD),
+    _Key("precision", _enum(Precision), Precision.FLOAT32),
+]
+
+_CLOTH_KEYS = [
+    _Key("shape", _enum(ClothShape), ClothShape.GRID),
+    _Key("size", _vector(2, _positive, "numbers > 0"), (1.0, 1.0)),
+    _Key("resolution", _vector(2, _integer(2), "integers >= 2"), (64, 64)),
+    _Key("center", _vector(3), (0.0, 0.6, 0.0)),
+    _Key("mesh", _string, None),
+    _Key("translate", _vector(3), (0.0, 0.0, 0.0)),
+    _Key("velocity", _vector(3), (0.0, 0.0, 0.0)),
+    _Key("material", _material_name, "cotton"),
+    _Key("pinned", _pin_list, ()),
+] + [_Key(name, _number, None) for name in _MATERIAL_KEYS]
+
+COLLIDER_SCHEMAS: dict[str, tuple[type, list[_Key]]] = {
+    "sphere": (
+        SphereSpec,
+        [
+            _Key("center", _vector(3), (0.0, 0.0, 0.0)),
+            _Key("radius", _positive),
+            _Key("friction", _nonnegative, 0.4),
+        ],
+    ),
+    "plane": (
+        PlaneSpec,
+        [
+            _Key("point", _vector(3), (0.0, 0.0, 0.0)),
+            _Key("normal", _unit_vector, (0.0, 1.0, 0.0)),
+            _Key("friction", _nonnegative, 0.5),
+        ],
+    ),
+}
+"""Collider shapes by scene name: the spec dataclass and its keys (besides `shape`)."""
+
+_OUTPUT_KEYS = [_Key("directory", _string, "out/scene")]
+
+_TABLES = ("simulation", "cloth", "colliders", "output")
+
+
+def grid_pin_names(nx: int, nz: int) -> dict[str, list[int]]:
+    """Named vertex sets of an nx x nz grid (vertex (i, j) has index j * nx + i)."""
+    last_i, last_j = nx - 1, nz - 1
+    return {
+        "corner-x0z0": [0],
+        "corner-x1z0": [last_i],
+        "corner-x0z1": [last_j * nx],
+        "corner-x1z1": [last_j * nx + last_i],
+        "edge-x0": [j * nx for j in range(nz)],
+        "edge-x1": [j * nx + last_i for j in range(nz)],
+        "edge-z0": list(range(nx)),
+        "edge-z1": [last_j * nx + i for i in range(nx)],
+    }
+
+
+@dataclass(frozen=True)
+class Scene:
+    """A whole scene. Build it in Python with the same fields as the TOML tables.
+
+    Attributes:
+        simulation: time, gravity and solver settings.
+        cloth: the cloth.
+        colliders: collider specs (SphereSpec, PlaneSpec, ...).
+        output: where results go.
+        source: the file it was loaded from, if any (used in error messages and for relative
+            mesh paths).
+    """
+
+    simulation: SimulationSettings = field(default_factory=SimulationSettings)
+    cloth: ClothSpec = field(default_factory=ClothSpec)
+    colliders: tuple = ()
+    output: OutputSettings = field(default_factory=OutputSettings)
+    source: str | None = None
+
+    # ---- dict round trip -------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        """The scene as TOML-shaped plain data (enums as their names)."""
+
+        def plain(v: Any) -> Any:
+            if isinstance(v, Enum):
+                return v.value
+            if isinstance(v, tuple):
+                return [plain(x) for x in v]
+            return v
+
+        sim = {f.name: plain(getattr(self.simulation, f.name)) for f in fields(self.simulation)}
+        sim = {k: v for k, v in sim.items() if v is not None}
+        cloth = {
+            f.name: plain(getattr(self.cloth, f.name))
+            for f in fields(self.cloth)
+            if f.name != "overrides"
+        }
+        cloth = {k: v for k, v in cloth.items() if v is not None}
+        cloth.update(dict(self.cloth.overrides))
+        colliders = [{f.name: plain(getattr(c, f.name)) for f in fields(c)} for c in self.colliders]
+        return {
+            "simulation": sim,
+            "cloth": cloth,
+            "colliders": colliders,
+            "output": {"directory": self.output.directory},
+        }
+
+    @classmethod
+    def from_dict(
+        cls, data: Mapping[str, Any], *, source: str | None = None, base_dir: Path | None = None
+    ) -> Scene:
+        """Validate TOML-shaped data and build a Scene; raise SceneError on any problem."""
+        origin = source or "scene"
+        if not isinstance(data, Mapping):
+            raise SceneError(f"{origin}: a scene must be a table of tables")
+        for name in data:
+            if name not in _TABLES:
+                raise SceneError(
+                    f"{origin}: unknown table [{name}]; allowed tables: {', '.join(_TABLES)}"
+                )
+        sim = SimulationSettings(
+            **_read_table(data.get("simulation", {}), _SIMULATION_KEYS, "[simulation]", origin)
+        )
+        cloth = _read_cloth(data.get("cloth", {}), origin, base_dir)
+        raw_colliders = data.get("colliders", [])
+        if not isinstance(raw_colliders, list):
+            raise SceneError(f"{origin}: colliders must be an array of tables ([[colliders]])")
+        colliders = tuple(
+            _read_collider(raw, f"[[colliders]] #{i + 1}", origin)
+            for i, raw in enumerate(raw_colliders)
+        )
+        output = OutputSettings(
+            **_read_table(data.get("output", {}), _OUTPUT_KEYS, "[output]", origin)
+        )
+        return cls(simulation=sim, cloth=cloth, colliders=colliders, output=output, source=source)
+
+    def validated(self) -> Scene:
+        """Run a Python-built scene through the same checks as a file; return the checked copy."""
+        base = Path(self.source).parent if self.source else None
+        return Scene.from_dict(self.to_dict(), source=self.source, base_dir=base)
+
+
+def _read_cloth(raw: Any, origin: str, base_dir: Path | None) -> ClothSpec:
+    values = _read_table(raw, _CLOTH_KEYS, "[cloth]", origin)
+    overrides = {k: values.pop(k) for k in _MATERIAL_KEYS if values[k] is not None}
+    for k in _MATERIAL_KEYS:
+        values.pop(k, None)
+    material = MATERIAL_PRESETS[values["material"]].with_overrides(**overrides)
+    for name, value, allowed in material.validate():
+        raise SceneError(f"{origin}: [cloth] {name} = {value!r}: must be {allowed}")
+    if values["shape"] is ClothShape.MESH:
+        if values["mesh"] is None:
+            raise SceneError(
+                f'{origin}: [cloth] shape = "mesh" needs the key mesh = "path/to/cloth.obj"'
+            )
+        path = Path(values["mesh"])
+        if not path.is_absolute() and base_dir is not None:
+            path = base_dir / path
+        values["mesh"] = str(path)
+        # Imported here, not at module level: scene parsing must not depend on the builders.
+        from clothsim.cloth import load_obj_mesh
+
+        vertices, _ = load_obj_mesh(path)  # raises SceneError naming the file
+        vertex_count = len(vertices)
+        names: dict[str, list[int]] = {}
+    else:
+        if values["mesh"] is not None:
+            raise SceneError(f'{origin}: [cloth] mesh is only allowed with shape = "mesh"')
+        nx, nz = values["resolution"]
+        vertex_count = nx * nz
+        names = grid_pin_names(nx, nz)
+    for pin in values["pinned"]:
+        if isinstance(pin, str) and pin not in names:
+            allowed = ", ".join(names) if names else "vertex indices only for a mesh cloth"
+            raise SceneError(
+                f"{origin}: [cloth] pinned has unknown name {pin!r}; allowed: {allowed}"
+            )
+        if isinstance(pin, int) and pin >= vertex_count:
+            raise SceneError(
+                f"{origin}: [cloth] pinned has vertex index {pin}; the cloth has {vertex_count} "
+                f"vertices (0 to {vertex_count - 1})"
+            )
+    return ClothSpec(**values, overrides=overrides)
+
+
+def _read_collider(raw: Any, where: str, origin: str):
+    if not isinstance(raw, Mapping):
+        raise SceneError(f"{origin}: {where} must be a table")
+    shape = raw.get("shape")
+    if shape not in COLLIDER_SCHEMAS:
+        allowed = ", ".join(f'"{s}"' for s in COLLIDER_SCHEMAS)
+        raise SceneError(f"{origin}: {where} shape = {shape!r}: must be one of {allowed}")
+    spec_type, keys = COLLIDER_SCHEMAS[shape]
+    rest = {k: v for k, v in raw.items() if k != "shape"}
+    return spec_type(**_read_table(rest, keys, f'{where} (shape = "{shape}")', origin))
+
+
+def load_scene(path: str | Path) -> Scene:
+    """Read and validate a scene file.
+
+    Raises:
+        SceneError: the file is missing, is not valid TOML, or any key is missing, unknown or
+            out of range; the message names the file, the key, the value and what is allowed.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise SceneError(f"{path}: scene file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SceneError(f"{path}: cannot read scene file ({exc})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SceneError(f"{path}: not valid TOML ({exc})") from None
+    return Scene.from_dict(data, source=str(path), base_dir=path.parent)

@@ -1,0 +1,187 @@
+"""Simulation: builds model, state, colliders and solver from a scene and runs the frame loop."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from clothsim.cloth import build_cloth
+from clothsim.colliders import build_colliders
+from clothsim.contact import Contacts
+from clothsim.model import Model, build_model
+from clothsim.results import ResultWriter
+from clothsim.scene import Precision, Scene, SceneError
+from clothsim.solvers import make_solver
+from clothsim.state import State
+
+__all__ = ["Simulation", "SimulationError", "RUNAWAY_SPEED"]
+
+RUNAWAY_SPEED = 500.0
+"""A particle faster than this [m/s] means the simulation has blown up (a cloth falling 100 m
+reaches 45 m/s; nothing in a cloth scene comes near this)."""
+
+
+class SimulationError(RuntimeError):
+    """The simulation became unstable; the message says what to change."""
+
+
+def _pinned_indices(scene: Scene, names: dict[str, list[int]]) -> np.ndarray:
+    out: list[int] = []
+    for pin in scene.cloth.pinned:
+        out.extend(names[pin] if isinstance(pin, str) else [pin])
+    return np.unique(np.asarray(out, dtype=np.int64))
+
+
+class Simulation:
+    """A running simulation of one scene.
+
+    Args:
+        scene: the scene; it is validated again (a Python-built scene gets the same checks as a
+            file).
+
+    Attributes:
+        scene: the validated scene.
+        model: static arrays (`clothsim.model.Model`).
+        state: current `State`.
+        substeps: solver steps per frame.
+        frame: frames simulated so far.
+    """
+
+    def __init__(self, scene: Scene):
+        self.scene = scene.validated()
+        sim = self.scene.simulation
+        topology = build_cloth(self.scene.cloth)
+        dtype = np.float64 if sim.precision is Precision.FLOAT64 else np.float32
+        self.pinned = _pinned_indices(self.scene, topology.pin_names())
+        self.model: Model = build_model(
+            topology,
+            self.scene.cloth.resolved_material(),
+            pinned=self.pinned,
+            gravity=sim.gravity,
+            dtype=dtype,
+        )
+        self.colliders = build_colliders(self.scene.colliders)
+        self.contacts = Contacts.allocate(self.colliders, self.model.particle_count)
+        self.solver = make_solver(sim.solver, self.model)
+        self.frame_dt = 1.0 / sim.fps
+        self.substeps = sim.substeps or self.solver.default_substeps(self.model, self.frame_dt)
+        self.state = State(
+            self.model.particle_rest_q.copy(), np.zeros_like(self.model.particle_rest_q)
+        )
+        self.state.particle_qd[:] = np.asarray(self.scene.cloth.velocity, dtype)
+        self.state.particle_qd[self.pinned] = 0.0
+        self._next = self.state.copy()
+        self.frame = 0
+        self.time = 0.0
+
+    # ---- current state ---------------------------------------------------------------------
+    @property
+    def positions(self) -> np.ndarray:
+        """Current positions [m], shape (V, 3) (a copy)."""
+        return self.state.particle_q.copy()
+
+    @property
+    def velocities(self) -> np.ndarray:
+        """Current velocities [m/s], shape (V, 3) (a copy)."""
+        return self.state.particle_qd.copy()
+
+    @property
+    def faces(self) -> np.ndarray:
+        """Triangles, shape (T, 3), int32."""
+        return self.model.tri_indices
+
+    @property
+    def frame_count(self) -> int:
+        """Frames the scene asks for (after the initial frame)."""
+        return self.scene.simulation.frame_count
+
+    # ---- stepping --------------------------------------------------------------------------
+    def substep(self, dt: float | None = None) -> None:
+        """Advance one solver step of dt [s] (default: frame time / substeps)."""
+        dt = self.frame_dt / self.substeps if dt is None else dt
+        self.solver.step(self.model, self.state, self._next, self.contacts, dt)
+        self.state, self._next = self._next, self.state
+        self.time += dt
+
+    def step_frame(self) -> None:
+        """Advance one output frame (`substeps` solver steps).
+
+        Raises:
+            SimulationError: positions became NaN or a particle runs away.
+        """
+        for _ in range(self.substeps):
+            self.substep()
+        self.frame += 1
+        self.time = self.frame * self.frame_dt
+        self._check_stable()
+
+    def _check_stable(self) -> None:
+        q, qd = self.state.particle_q, self.state.particle_qd
+        if np.isfinite(q).all() and np.isfinite(qd).all():
+            speed = float(np.sqrt(np.max(np.einsum("ij,ij->i", qd, qd))))
+            if speed <= RUNAWAY_SPEED:
+                return
+            what = f"a particle moves at {speed:.3g} m/s"
+        else:
+            what = "positions became NaN"
+        raise SimulationError(
+            f"the simulation became unstable at frame {self.frame} (t = {self.time:.3f} s): {what}. "
+            f"Use more substeps (now {self.substeps} per frame; [simulation] substeps or --substeps), "
+            f'lower the cloth\'s stretch_stiffness, or the "xpbd" solver, which is stable at any stiffness.'
+        )
+
+    def run(
+        self,
+        out: str | Path | None = None,
+        *,
+        frames: int | None = None,
+        on_frame: Callable[[int, int], None] | None = None,
+    ) -> Path:
+        """Simulate the whole scene, streaming every frame (the initial one included) to `out`.
+
+        Args:
+            out: result directory; default the scene's `[output] directory`.
+            frames: number of frames to simulate; default the scene's duration times fps.
+            on_frame: called as on_frame(frames_done, frames_total) after each frame.
+
+        Returns:
+            the result directory. On SimulationError or KeyboardInterrupt the frames before it are
+            already on disk and the header records the status; the exception propagates.
+        """
+        out = Path(out if out is not None else self.scene.output.directory)
+        total = self.frame_count if frames is None else frames
+        if total < 1:
+            raise SceneError(f"frames = {total}: must be an integer >= 1")
+        writer = ResultWriter(
+            out,
+            scene=self.scene.to_dict(),
+            faces=self.faces,
+            particle_count=self.model.particle_count,
+            fps=1.0 / self.frame_dt,
+            dtype=self.model.dtype,
+            extra={"substeps": self.substeps, "solver": self.solver.name},
+        )
+        started = time.perf_counter()
+        with writer:
+            writer.write_frame(self.time, self.state.particle_q)
+            for done in range(1, total + 1):
+                try:
+                    self.step_frame()
+                except SimulationError as exc:
+                    writer.close(
+                        "failed", message=str(exc), wall_time=time.perf_counter() - started
+                    )
+                    raise
+                writer.write_frame(self.time, self.state.particle_q)
+                if on_frame is not None:
+                    on_frame(done, total)
+            writer.close("complete", wall_time=time.perf_counter() - started)
+        return out
+
+    def realtime_factor(self, wall_time: float) -> float:
+        """Simulated time per wall-clock time for the frames simulated so far."""
+        return self.time / wall_time if wall_time > 0 else math.inf

@@ -1,0 +1,31 @@
+"""The interface every solver implements."""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["Solver"]
+
+
+class Solver:
+    """A cloth solver: advances a State by one substep.
+
+    Subclasses implement `step` (predict -> detect contacts -> solve -> resolve contacts ->
+    update velocities) and `default_substeps`.
+    """
+
+    name = "solver"
+
+    def __init__(self, model):
+        # Scratch buffers, allocated once: nothing is allocated on the hot path.
+        self._normals = np.zeros((model.particle_count, 3), model.dtype)
+        self._touched = np.zeros(model.particle_count, np.uint8)
+        self._gravity = model.gravity.reshape(1, 3).astype(model.dtype)
+
+    def default_substeps(self, model, frame_dt: float) -> int:
+        """Substeps per frame of length frame_dt [s] when the scene does not say."""
+        raise NotImplementedError
+
+    def step(self, model, state_in, state_out, contacts, dt: float) -> None:
+        """Advance state_in by dt [s] into state_out (the caller swaps them)."""
+        raise NotImplementedError
