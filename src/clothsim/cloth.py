@@ -214,9 +214,7 @@ def load_obj_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     if faces.ndim != 2 or len(faces) == 0 or faces.shape[1] != 3:
         raise SceneError(f"{path}: malformed OBJ file: no faces (an OBJ cloth needs 'f' lines)")
     if faces.min() < 0 or faces.max() >= len(vertices):
-        raise SceneError(
-            f"{path}: malformed OBJ file: a face refers to a vertex that does not exist"
-        )
+        raise SceneError(f"{path}: malformed OBJ file: a face refers to a vertex that does not exist")
     if not np.isfinite(vertices).all():
         raise SceneError(f"{path}: malformed OBJ file: a vertex coordinate is not a finite number")
     return vertices, faces.astype(np.int32)

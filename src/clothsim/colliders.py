@@ -101,9 +101,7 @@ def collider_signed_distance(kind: int, p: np.ndarray, x0: float, x1: float, x2:
 
 
 @njit(cache=True, inline="always")
-def collider_surface_velocity(
-    p: np.ndarray, v: np.ndarray, w: np.ndarray, x0: float, x1: float, x2: float
-):
+def collider_surface_velocity(p: np.ndarray, v: np.ndarray, w: np.ndarray, x0: float, x1: float, x2: float):
     """Velocity [m/s] of the collider's material at the point x: v + w x (x - origin)."""
     rx, ry, rz = x0 - p[0], x1 - p[1], x2 - p[2]
     return (

@@ -77,9 +77,7 @@ def detect_contacts(
         dx = q_pred[i, 0] - q[i, 0]
         dy = q_pred[i, 1] - q[i, 1]
         dz = q_pred[i, 2] - q[i, 2]
-        reach = thickness + CONTACT_MARGIN_FACTOR * (
-            thickness + math.sqrt(dx * dx + dy * dy + dz * dz)
-        )
+        reach = thickness + CONTACT_MARGIN_FACTOR * (thickness + math.sqrt(dx * dx + dy * dy + dz * dz))
         for c in range(collider_kind.shape[0]):
             d, _, _, _ = collider_signed_distance(
                 collider_kind[c], collider_params[c], q_pred[i, 0], q_pred[i, 1], q_pred[i, 2]

@@ -139,9 +139,7 @@ def write_obj(path: str | Path, vertices: np.ndarray, faces: np.ndarray) -> None
     import trimesh
 
     mesh = trimesh.Trimesh(vertices=np.asarray(vertices, np.float64), faces=faces, process=False)
-    Path(path).write_text(
-        trimesh.exchange.obj.export_obj(mesh, include_normals=False), encoding="utf-8"
-    )
+    Path(path).write_text(trimesh.exchange.obj.export_obj(mesh, include_normals=False), encoding="utf-8")
 
 
 @dataclass

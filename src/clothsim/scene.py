@@ -12,7 +12,7 @@ import math
 import tomllib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, fields
-from enum import Enum
+from enum import Enum, StrEnum
 from pathlib import Path
 from typing import Any
 
@@ -38,21 +38,21 @@ class SceneError(ValueError):
     """A scene (file, dict or dataclass) is invalid; the message says where, what and what is allowed."""
 
 
-class SolverName(str, Enum):
+class SolverName(StrEnum):
     """Solvers selectable with `[simulation] solver`."""
 
     XPBD = "xpbd"
     MASS_SPRING = "mass-spring"
 
 
-class Precision(str, Enum):
+class Precision(StrEnum):
     """Floating-point type of the simulation state."""
 
     FLOAT32 = "float32"
     FLOAT64 = "float64"
 
 
-class ClothShape(str, Enum):
+class ClothShape(StrEnum):
     GRID = "grid"
     MESH = "mesh"
 
@@ -167,9 +167,7 @@ def _read_table(raw: Any, keys: list[_Key], where: str, origin: str) -> dict[str
     known = {k.name: k for k in keys}
     for name in raw:
         if name not in known:
-            raise SceneError(
-                f"{origin}: {where} has unknown key {name!r}; allowed keys: {', '.join(known)}"
-            )
+            raise SceneError(f"{origin}: {where} has unknown key {name!r}; allowed keys: {', '.join(known)}")
     out = {}
     for key in keys:
         if key.name in raw:
@@ -177,9 +175,7 @@ def _read_table(raw: Any, keys: list[_Key], where: str, origin: str) -> dict[str
             try:
                 out[key.name] = key.parse(value)
             except _Bad as bad:
-                raise SceneError(
-                    f"{origin}: {where} {key.name} = {value!r}: must be {bad.allowed}"
-                ) from None
+                raise SceneError(f"{origin}: {where} {key.name} = {value!r}: must be {bad.allowed}") from None
         elif key.default is _REQUIRED:
             raise SceneError(f"{origin}: {where} is missing the required key {key.name!r}")
         else:
@@ -374,9 +370,7 @@ class Scene:
         sim = {f.name: plain(getattr(self.simulation, f.name)) for f in fields(self.simulation)}
         sim = {k: v for k, v in sim.items() if v is not None}
         cloth = {
-            f.name: plain(getattr(self.cloth, f.name))
-            for f in fields(self.cloth)
-            if f.name != "overrides"
+            f.name: plain(getattr(self.cloth, f.name)) for f in fields(self.cloth) if f.name != "overrides"
         }
         cloth = {k: v for k, v in cloth.items() if v is not None}
         cloth.update(dict(self.cloth.overrides))
@@ -398,9 +392,7 @@ class Scene:
             raise SceneError(f"{origin}: a scene must be a table of tables")
         for name in data:
             if name not in _TABLES:
-                raise SceneError(
-                    f"{origin}: unknown table [{name}]; allowed tables: {', '.join(_TABLES)}"
-                )
+                raise SceneError(f"{origin}: unknown table [{name}]; allowed tables: {', '.join(_TABLES)}")
         sim = SimulationSettings(
             **_read_table(data.get("simulation", {}), _SIMULATION_KEYS, "[simulation]", origin)
         )
@@ -409,12 +401,9 @@ class Scene:
         if not isinstance(raw_colliders, list):
             raise SceneError(f"{origin}: colliders must be an array of tables ([[colliders]])")
         colliders = tuple(
-            _read_collider(raw, f"[[colliders]] #{i + 1}", origin)
-            for i, raw in enumerate(raw_colliders)
+            _read_collider(raw, f"[[colliders]] #{i + 1}", origin) for i, raw in enumerate(raw_colliders)
         )
-        output = OutputSettings(
-            **_read_table(data.get("output", {}), _OUTPUT_KEYS, "[output]", origin)
-        )
+        output = OutputSettings(**_read_table(data.get("output", {}), _OUTPUT_KEYS, "[output]", origin))
         return cls(simulation=sim, cloth=cloth, colliders=colliders, output=output, source=source)
 
     def validated(self) -> Scene:
@@ -433,9 +422,7 @@ def _read_cloth(raw: Any, origin: str, base_dir: Path | None) -> ClothSpec:
         raise SceneError(f"{origin}: [cloth] {name} = {value!r}: must be {allowed}")
     if values["shape"] is ClothShape.MESH:
         if values["mesh"] is None:
-            raise SceneError(
-                f'{origin}: [cloth] shape = "mesh" needs the key mesh = "path/to/cloth.obj"'
-            )
+            raise SceneError(f'{origin}: [cloth] shape = "mesh" needs the key mesh = "path/to/cloth.obj"')
         path = Path(values["mesh"])
         if not path.is_absolute() and base_dir is not None:
             path = base_dir / path
@@ -455,9 +442,7 @@ def _read_cloth(raw: Any, origin: str, base_dir: Path | None) -> ClothSpec:
     for pin in values["pinned"]:
         if isinstance(pin, str) and pin not in names:
             allowed = ", ".join(names) if names else "vertex indices only for a mesh cloth"
-            raise SceneError(
-                f"{origin}: [cloth] pinned has unknown name {pin!r}; allowed: {allowed}"
-            )
+            raise SceneError(f"{origin}: [cloth] pinned has unknown name {pin!r}; allowed: {allowed}")
         if isinstance(pin, int) and pin >= vertex_count:
             raise SceneError(
                 f"{origin}: [cloth] pinned has vertex index {pin}; the cloth has {vertex_count} "

@@ -69,9 +69,7 @@ class Simulation:
         self.solver = make_solver(sim.solver, self.model)
         self.frame_dt = 1.0 / sim.fps
         self.substeps = sim.substeps or self.solver.default_substeps(self.model, self.frame_dt)
-        self.state = State(
-            self.model.particle_rest_q.copy(), np.zeros_like(self.model.particle_rest_q)
-        )
+        self.state = State(self.model.particle_rest_q.copy(), np.zeros_like(self.model.particle_rest_q))
         self.state.particle_qd[:] = np.asarray(self.scene.cloth.velocity, dtype)
         self.state.particle_qd[self.pinned] = 0.0
         self._next = self.state.copy()
@@ -172,9 +170,7 @@ class Simulation:
                 try:
                     self.step_frame()
                 except SimulationError as exc:
-                    writer.close(
-                        "failed", message=str(exc), wall_time=time.perf_counter() - started
-                    )
+                    writer.close("failed", message=str(exc), wall_time=time.perf_counter() - started)
                     raise
                 writer.write_frame(self.time, self.state.particle_q)
                 if on_frame is not None:

@@ -53,11 +53,7 @@ def integrate_velocity(qd, accel, inv_mass, normals, drag, dt, qd_out):
             a = accel[i, k] if per_particle else accel[0, k]
             qd_out[i, k] = qd[i, k] + dt * a
         if drag > 0.0:
-            vn = (
-                qd_out[i, 0] * normals[i, 0]
-                + qd_out[i, 1] * normals[i, 1]
-                + qd_out[i, 2] * normals[i, 2]
-            )
+            vn = qd_out[i, 0] * normals[i, 0] + qd_out[i, 1] * normals[i, 1] + qd_out[i, 2] * normals[i, 2]
             for k in range(3):
                 qd_out[i, k] -= keep * vn * normals[i, k]
 

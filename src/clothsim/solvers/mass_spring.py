@@ -39,9 +39,7 @@ def accumulate_spring_forces(q, qd, indices, rest, stiffness, damping, offsets, 
             if length < EPSILON_LENGTH:
                 continue
             nx, ny, nz = dx / length, dy / length, dz / length
-            closing = (
-                nx * (qd[j, 0] - qd[i, 0]) + ny * (qd[j, 1] - qd[i, 1]) + nz * (qd[j, 2] - qd[i, 2])
-            )
+            closing = nx * (qd[j, 0] - qd[i, 0]) + ny * (qd[j, 1] - qd[i, 1]) + nz * (qd[j, 2] - qd[i, 2])
             f = stiffness[s] * (length - rest[s]) + damping[s] * closing
             force[i, 0] += f * nx
             force[i, 1] += f * ny

@@ -41,9 +41,7 @@ stretch under gravity within a few per cent (see tests/test_solvers.py::test_def
 
 
 @njit(cache=True, parallel=True)
-def solve_distance_constraints(
-    q, q_prev, inv_mass, indices, rest, stiffness, damping_time, offsets, dt
-):
+def solve_distance_constraints(q, q_prev, inv_mass, indices, rest, stiffness, damping_time, offsets, dt):
     """One Gauss-Seidel pass over distance constraints C = |x_j - x_i| - rest, compliance 1/k."""
     gamma = damping_time / dt  # alpha~ beta~ / dt with beta = damping_time * k
     for color in range(offsets.shape[0] - 1):
@@ -74,9 +72,7 @@ def solve_distance_constraints(
 
 
 @njit(cache=True, parallel=True)
-def solve_bending_constraints(
-    q, q_prev, inv_mass, indices, rest_angle, stiffness, damping_time, offsets, dt
-):
+def solve_bending_constraints(q, q_prev, inv_mass, indices, rest_angle, stiffness, damping_time, offsets, dt):
     """One Gauss-Seidel pass over dihedral constraints C = theta - theta0, compliance 1/k."""
     gamma = damping_time / dt
     for color in range(offsets.shape[0] - 1):
