@@ -28,6 +28,7 @@ __all__ = [
     "SphereSpec",
     "PlaneSpec",
     "OutputSettings",
+    "RenderSettings",
     "Scene",
     "load_scene",
     "grid_pin_names",
@@ -319,7 +320,152 @@ COLLIDER_SCHEMAS: dict[str, tuple[type, list[_Key]]] = {
 
 _OUTPUT_KEYS = [_Key("directory", _string, "out/scene")]
 
-_TABLES = ("simulation", "cloth", "colliders", "output")
+
+# --------------------------------------------------------------------------------------------
+# [render]: how `clothsim render`, `run --video` and the stills look. Read only by the renderer.
+
+
+def _color(x: Any) -> tuple[float, float, float]:
+    """An sRGB colour: [r, g, b] with components in [0, 1], or a "#rrggbb" string."""
+    allowed = 'a colour: [r, g, b] with numbers in 0..1, or "#rrggbb"'
+    if isinstance(x, str):
+        text = x[1:] if x.startswith("#") else ""
+        if len(text) != 6 or any(c not in "0123456789abcdefABCDEF" for c in text):
+            raise _Bad(allowed)
+        return tuple(int(text[k : k + 2], 16) / 255.0 for k in (0, 2, 4))
+    try:
+        rgb = _vector(3)(x)
+    except _Bad:
+        raise _Bad(allowed) from None
+    if any(not 0.0 <= c <= 1.0 for c in rgb):
+        raise _Bad(allowed)
+    return rgb
+
+
+def _boolean(x: Any) -> bool:
+    if not isinstance(x, bool):
+        raise _Bad("true or false")
+    return x
+
+
+def _image_size(x: Any) -> tuple[int, int]:
+    # H.264 with 4:2:0 chroma (what every player reads) needs even sizes.
+    allowed = "a list of 2 even integers [width, height], each from 16 to 8192"
+    try:
+        size = _vector(2, _integer(16))(x)
+    except _Bad:
+        raise _Bad(allowed) from None
+    if any(v % 2 or v > 8192 for v in size):
+        raise _Bad(allowed)
+    return size
+
+
+def _fov(x: Any) -> float:
+    x = _number(x)
+    if not 1.0 <= x <= 170.0:
+        raise _Bad("a number of degrees from 1 to 170")
+    return x
+
+
+def _one_of(values: tuple[int, ...]) -> Callable[[Any], int]:
+    def parse(x: Any) -> int:
+        if isinstance(x, bool) or x not in values:
+            raise _Bad("one of " + ", ".join(str(v) for v in values))
+        return int(x)
+
+    return parse
+
+
+def _direction(x: Any) -> tuple[float, float, float]:
+    """A non-zero vector, kept as given (the renderer normalises it)."""
+    v = _vector(3)(x)
+    if math.sqrt(sum(c * c for c in v)) < 1e-12:
+        raise _Bad("a non-zero vector of 3 numbers")
+    return v
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    """`[render]`: image size, camera, colours and lighting of rendered images and videos.
+
+    Colours are sRGB, [r, g, b] in 0..1 or "#rrggbb". Every key is optional.
+
+    Attributes:
+        resolution: image [width, height] in pixels, even numbers (default 1280 x 720).
+        camera_position: eye point [m]; None (default) frames the scene: the camera looks at it
+            from the front-right and above, far enough back that the cloth and every bounded
+            collider fit in the view.
+        camera_target: point looked at [m]; None (default) is the centre of the framed scene.
+        camera_up: the image's up direction (any length); None (default) is opposite to gravity (+y without
+            gravity).
+        fov: vertical field of view [degrees] (default 40).
+        cloth_front: colour of the cloth's front side, the side its triangles' normals point to.
+        cloth_back: colour of the cloth's back side.
+        collider_color: colour of bounded colliders (spheres, boxes, meshes, ...).
+        ground_color: colour of planes.
+        background: colour behind the scene.
+        light_direction: direction towards the (distant) key light; need not be unit length.
+        shadows: soft shadows from the key light (default true).
+        samples: anti-aliasing samples per pixel: 1, 2, 4 or 8 (default 4; more than the
+            graphics driver offers is reduced to its maximum).
+        gif_width: width of GIFs in pixels (height keeps the aspect ratio; default 480).
+    """
+
+    resolution: tuple[int, int] = (1280, 720)
+    camera_position: tuple[float, float, float] | None = None
+    camera_target: tuple[float, float, float] | None = None
+    camera_up: tuple[float, float, float] | None = None
+    fov: float = 40.0
+    cloth_front: tuple[float, float, float] = (0.80, 0.22, 0.18)
+    cloth_back: tuple[float, float, float] = (0.96, 0.78, 0.30)
+    collider_color: tuple[float, float, float] = (0.62, 0.66, 0.72)
+    ground_color: tuple[float, float, float] = (0.80, 0.80, 0.78)
+    background: tuple[float, float, float] = (0.93, 0.95, 0.98)
+    light_direction: tuple[float, float, float] = (0.35, 1.0, 0.45)
+    shadows: bool = True
+    samples: int = 4
+    gif_width: int = 480
+
+
+_RENDER_KEYS = [
+    _Key("resolution", _image_size, (1280, 720)),
+    _Key("camera_position", _vector(3), None),
+    _Key("camera_target", _vector(3), None),
+    _Key("camera_up", _direction, None),
+    _Key("fov", _fov, 40.0),
+    _Key("cloth_front", _color, RenderSettings.cloth_front),
+    _Key("cloth_back", _color, RenderSettings.cloth_back),
+    _Key("collider_color", _color, RenderSettings.collider_color),
+    _Key("ground_color", _color, RenderSettings.ground_color),
+    _Key("background", _color, RenderSettings.background),
+    _Key("light_direction", _direction, RenderSettings.light_direction),
+    _Key("shadows", _boolean, True),
+    _Key("samples", _one_of((1, 2, 4, 8)), 4),
+    _Key("gif_width", _integer(16), 480),
+]
+
+
+def _read_render(raw: Any, origin: str) -> RenderSettings:
+    values = _read_table(raw, _RENDER_KEYS, "[render]", origin)
+    eye, target, up = values["camera_position"], values["camera_target"], values["camera_up"]
+    if eye is not None and target is not None:
+        view = [t - e for e, t in zip(eye, target, strict=True)]
+        length = math.sqrt(sum(c * c for c in view))
+        if length < 1e-9:
+            raise SceneError(
+                f"{origin}: [render] camera_position = {list(eye)!r}: must differ from camera_target"
+            )
+        up_dot_view = sum(u * c for u, c in zip(up or view, view, strict=True))
+        up_length = math.sqrt(sum(u * u for u in up or view))
+        if up is not None and abs(up_dot_view) > (1 - 1e-6) * length * up_length:
+            raise SceneError(
+                f"{origin}: [render] camera_up = {list(up)!r}: must not be parallel to the line of sight "
+                "from camera_position to camera_target"
+            )
+    return RenderSettings(**values)
+
+
+_TABLES = ("simulation", "cloth", "colliders", "output", "render")
 
 
 def grid_pin_names(nx: int, nz: int) -> dict[str, list[int]]:
@@ -346,6 +492,7 @@ class Scene:
         cloth: the cloth.
         colliders: collider specs (SphereSpec, PlaneSpec, ...).
         output: where results go.
+        render: how rendered images and videos look (`[render]`).
         source: the file it was loaded from, if any (used in error messages and for relative
             mesh paths).
     """
@@ -354,6 +501,7 @@ class Scene:
     cloth: ClothSpec = field(default_factory=ClothSpec)
     colliders: tuple = ()
     output: OutputSettings = field(default_factory=OutputSettings)
+    render: RenderSettings = field(default_factory=RenderSettings)
     source: str | None = None
 
     # ---- dict round trip -------------------------------------------------------------------
@@ -380,6 +528,11 @@ class Scene:
             "cloth": cloth,
             "colliders": colliders,
             "output": {"directory": self.output.directory},
+            "render": {
+                f.name: plain(getattr(self.render, f.name))
+                for f in fields(self.render)
+                if getattr(self.render, f.name) is not None
+            },
         }
 
     @classmethod
@@ -404,7 +557,10 @@ class Scene:
             _read_collider(raw, f"[[colliders]] #{i + 1}", origin) for i, raw in enumerate(raw_colliders)
         )
         output = OutputSettings(**_read_table(data.get("output", {}), _OUTPUT_KEYS, "[output]", origin))
-        return cls(simulation=sim, cloth=cloth, colliders=colliders, output=output, source=source)
+        render = _read_render(data.get("render", {}), origin)
+        return cls(
+            simulation=sim, cloth=cloth, colliders=colliders, output=output, render=render, source=source
+        )
 
     def validated(self) -> Scene:
         """Run a Python-built scene through the same checks as a file; return the checked copy."""
@@ -430,7 +586,10 @@ def _read_cloth(raw: Any, origin: str, base_dir: Path | None) -> ClothSpec:
         # Imported here, not at module level: scene parsing must not depend on the builders.
         from clothsim.cloth import load_obj_mesh
 
-        vertices, _ = load_obj_mesh(path)  # raises SceneError naming the file
+        try:
+            vertices, _ = load_obj_mesh(path)
+        except SceneError as exc:
+            raise SceneError(f"{origin}: [cloth] mesh = {raw['mesh']!r}: {exc}") from None
         vertex_count = len(vertices)
         names: dict[str, list[int]] = {}
     else:
