@@ -1,12 +1,18 @@
 """The `clothsim` command.
 
     clothsim run SCENE [--out DIR] [--frames N | --duration S] [--resolution N [N]] [--solver NAME]
-                       [--substeps N] [--precision float32|float64] [--quiet]
-    clothsim demo [--out DIR]          the lecture's scene into ./out/sphere
+                       [--substeps N] [--precision float32|float64] [--video] [--gif] [--quiet]
+    clothsim demo [--out DIR] [--gif] [--no-video]   the lecture's scene into ./out/sphere, with
+                                                     out/sphere/sphere.mp4
+    clothsim render DIR [--out FILE|DIR] [--gif] [--frames SEL] [--still FRAME ...] [--png]
+                        [--size W H] [--fps F] [--quiet]
+    clothsim export DIR --format obj|ply|usd [--out PATH] [--frames SEL] [--quiet]
+    clothsim view SCENE|DIR [--port N] [--host ADDR]   live viewer in the browser
     clothsim scenes                    list the bundled scenes
 
-SCENE is a path to a TOML file or the name of a bundled scene ("sphere", "hanging", ...).
-Bad input exits with status 2 and a one-line message; an unstable simulation with status 1.
+SCENE is a path to a TOML file or the name of a bundled scene ("sphere", "hanging", ...); DIR is
+a result directory written by `run`. Bad input and a missing optional dependency exit with status
+2 and a one-line message (for the latter, what to install); an unstable simulation with status 1.
 """
 
 from __future__ import annotations
@@ -18,8 +24,12 @@ from dataclasses import replace
 from importlib import resources
 from pathlib import Path
 
-from clothsim.results import ResultError
+from clothsim.io.dependencies import MissingDependencyError
+from clothsim.io.exporters import ExportError
+from clothsim.render.renderer import RenderError
+from clothsim.results import ResultError, load_result, prepare_output_directory
 from clothsim.scene import ClothShape, Precision, Scene, SceneError, SolverName, load_scene
+from clothsim.viewer.server import ViewerError
 
 __all__ = ["main", "build_parser", "bundled_scene_path", "bundled_scene_names"]
 
@@ -111,20 +121,54 @@ def _add_simulation_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def simulate(scene: Scene, out: str | None, *, quiet: bool) -> int:
-    """Run a scene to disk with a progress bar and a one-line summary; return the exit code."""
+def _start_video(sim, out_dir: Path, *, mp4: bool, gif: bool):
+    """A FrameRecorder for DIR/NAME.mp4 and/or DIR/NAME.gif that has the initial frame already."""
+    from clothsim.render import FrameRecorder, default_video_path
+
+    prepare_output_directory(out_dir)  # refuse a bad directory before anything is rendered
+    recorder = FrameRecorder(
+        sim.scene,
+        sim.faces,
+        sim.positions,
+        mp4=default_video_path(out_dir) if mp4 else None,
+        gif=default_video_path(out_dir, ".gif") if gif else None,
+        fps=1.0 / sim.frame_dt,
+    )
+    recorder.add(sim.positions, sim.time)
+    return recorder
+
+
+def simulate(scene: Scene, out: str | None, *, quiet: bool, video: bool = False, gif: bool = False) -> int:
+    """Run a scene to disk with a progress bar and a one-line summary; return the exit code.
+
+    With `video` (`gif`), every frame is also rendered as it is simulated into DIR/NAME.mp4
+    (DIR/NAME.gif); a failed or interrupted run keeps the video of the frames before it.
+    """
+    from contextlib import nullcontext
+
     from tqdm import tqdm
 
     from clothsim.simulation import Simulation, SimulationError
 
     sim = Simulation(scene)
     out_dir = Path(out) if out else Path(scene.output.directory)
+    recorder = _start_video(sim, out_dir, mp4=video, gif=gif) if video or gif else None
     total = sim.frame_count
     bar = tqdm(total=total, unit="frame", disable=quiet or None, file=sys.stderr, dynamic_ncols=True)
-    bar.set_description(f"{sim.model.particle_count} particles, {sim.solver.name}, {sim.substeps} substeps")
+    bar.set_description(
+        f"{sim.model.particle_count} particles, {sim.solver.name}, {sim.substeps} substeps"
+        + (", rendering" if recorder else "")
+    )
+
+    def on_frame(done: int, _total: int) -> None:
+        if recorder is not None:
+            recorder.add(sim.state.particle_q, sim.time)
+        bar.update(1)
+
     started = time.perf_counter()
     try:
-        sim.run(out_dir, on_frame=lambda done, _: bar.update(1))
+        with recorder or nullcontext():
+            sim.run(out_dir, on_frame=on_frame)
     except SimulationError as exc:
         bar.close()
         print(f"clothsim: {exc} Frames before it are in {out_dir}.", file=sys.stderr)
@@ -138,21 +182,82 @@ def simulate(scene: Scene, out: str | None, *, quiet: bool) -> int:
         return EXIT_INTERRUPTED
     bar.close()
     wall = time.perf_counter() - started
+    videos = "".join(f", {p}" for p in recorder.targets) if recorder else ""
     print(
         f"clothsim: {total} frames ({sim.time:.2f} s simulated) in {wall:.2f} s, "
-        f"{sim.realtime_factor(wall):.1f}x real time -> {out_dir}"
+        f"{sim.realtime_factor(wall):.1f}x real time -> {out_dir}{videos}"
     )
     return EXIT_OK
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
     scene = apply_overrides(load_scene(_resolve_scene_argument(args.scene)), args)
-    return simulate(scene, args.out, quiet=args.quiet)
+    return simulate(scene, args.out, quiet=args.quiet, video=args.video, gif=args.gif)
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     scene = load_scene(bundled_scene_path("sphere"))
-    return simulate(scene, args.out or "out/sphere", quiet=args.quiet)
+    return simulate(scene, args.out or "out/sphere", quiet=args.quiet, video=not args.no_video, gif=args.gif)
+
+
+def _frame_selection(text: str | None, result) -> list[int]:
+    from clothsim.render import parse_frame_selection
+
+    try:
+        return parse_frame_selection(text, result.frame_count)
+    except ValueError as exc:
+        raise CommandError(f"--{exc}") from None
+
+
+def _cmd_render(args: argparse.Namespace) -> int:
+    from clothsim.render import default_video_path, render_result, render_stills
+
+    result = load_result(args.directory)
+    frames = _frame_selection(args.frames, result)
+    size = tuple(args.size) if args.size else None
+    if size and (size[0] % 2 or size[1] % 2 or min(size) < 16):
+        raise CommandError(f"--size {size[0]} {size[1]}: width and height must be even numbers >= 16")
+    if args.still or args.png:
+        if args.still:
+            frames = _frame_selection(",".join(str(f) for f in args.still), result)
+        paths = render_stills(result, frames, args.out, size=size, progress=not args.quiet)
+    else:
+        out = Path(args.out) if args.out else default_video_path(args.directory)
+        if out.suffix not in (".mp4", ".gif"):
+            raise CommandError(f"--out {out}: a video file name must end in .mp4 or .gif")
+        gif = out.with_suffix(".gif") if args.gif or out.suffix == ".gif" else None
+        mp4 = out if out.suffix == ".mp4" else None
+        paths = render_result(
+            result, mp4=mp4, gif=gif, frames=frames, size=size, fps=args.fps, progress=not args.quiet
+        )
+    shown = ", ".join(str(p) for p in paths[:3]) + (f", ... ({len(paths)} files)" if len(paths) > 3 else "")
+    print(f"clothsim: rendered {len(frames)} frames -> {shown}")
+    return EXIT_OK
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from clothsim.io import export
+
+    result = load_result(args.directory)
+    frames = _frame_selection(args.frames, result)
+    paths = export(result, args.format, args.out, frames=frames, progress=not args.quiet)
+    where = paths[0].parent if len(paths) > 1 else paths[0]
+    files = f"{len(paths)} file" + ("s" if len(paths) != 1 else "")
+    print(f"clothsim: exported {len(frames)} frames as {args.format} -> {where} ({files})")
+    return EXIT_OK
+
+
+def _cmd_view(args: argparse.Namespace) -> int:
+    from clothsim.viewer import serve
+
+    target = Path(args.target)
+    if (target / "result.json").exists():
+        if args.resolution or args.solver or args.substeps:
+            raise CommandError(f"{target} is a result: --resolution, --solver and --substeps apply to scenes")
+        source = load_result(target)
+    else:
+        source = apply_overrides(load_scene(_resolve_scene_argument(args.target)), args)
+    return serve(source, host=args.host, port=args.port)
 
 
 def _cmd_scenes(args: argparse.Namespace) -> int:
@@ -169,12 +274,54 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="simulate a scene file (or a bundled scene by name)")
     run.add_argument("scene", help="scene file (TOML) or bundled scene name")
     _add_simulation_options(run)
+    run.add_argument("--video", action="store_true", help="render DIR/NAME.mp4 while simulating")
+    run.add_argument("--gif", action="store_true", help="render DIR/NAME.gif while simulating")
     run.set_defaults(func=_cmd_run)
 
-    demo = sub.add_parser("demo", help="the lecture's scene: a cloth falls onto a sphere, into ./out/sphere")
+    demo = sub.add_parser(
+        "demo", help="the lecture's scene: a cloth falls onto a sphere, into ./out/sphere with sphere.mp4"
+    )
     demo.add_argument("--out", metavar="DIR", help="result directory (default out/sphere)")
+    demo.add_argument("--gif", action="store_true", help="also render DIR/NAME.gif")
+    demo.add_argument("--no-video", action="store_true", help="simulate only, no video")
     demo.add_argument("--quiet", action="store_true", help="no progress bar")
     demo.set_defaults(func=_cmd_demo)
+
+    frames_help = 'frames to use: "START:STOP[:STEP]", "N" or "A,B,C" (default all)'
+    render = sub.add_parser("render", help="render a result into a video (MP4, GIF) or PNG stills")
+    render.add_argument("directory", metavar="DIR", help="result directory")
+    render.add_argument(
+        "--out", metavar="PATH", help="video file (.mp4 or .gif; default DIR/NAME.mp4), or the PNGs' folder"
+    )
+    render.add_argument("--gif", action="store_true", help="also write a GIF beside the MP4")
+    render.add_argument("--frames", metavar="SEL", help=frames_help)
+    render.add_argument(
+        "--still", type=int, nargs="+", metavar="FRAME", help="write these frames as PNG stills (no video)"
+    )
+    render.add_argument("--png", action="store_true", help="write every selected frame as a PNG (no video)")
+    render.add_argument("--size", type=_positive_int, nargs=2, metavar=("W", "H"), help="image size [pixels]")
+    render.add_argument("--fps", type=_positive_float, help="video frames per second (default the result's)")
+    render.add_argument("--quiet", action="store_true", help="no progress bar")
+    render.set_defaults(func=_cmd_render)
+
+    from clothsim.io import export_formats
+
+    export = sub.add_parser("export", help="export a result as an OBJ or PLY sequence or a USD stage")
+    export.add_argument("directory", metavar="DIR", help="result directory")
+    export.add_argument("--format", required=True, choices=export_formats(), help="file format")
+    export.add_argument("--out", metavar="PATH", help="folder (obj, ply) or file (usd); default inside DIR")
+    export.add_argument("--frames", metavar="SEL", help=frames_help)
+    export.add_argument("--quiet", action="store_true", help="no progress bar")
+    export.set_defaults(func=_cmd_export)
+
+    view = sub.add_parser("view", help="live viewer in the browser: simulate a scene, or play back a result")
+    view.add_argument("target", metavar="SCENE|DIR", help="scene file, bundled scene name, or result folder")
+    view.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
+    view.add_argument("--port", type=_positive_int, default=8080, help="port (default 8080)")
+    view.add_argument("--resolution", type=_positive_int, nargs="+", metavar="N", help="grid size (SCENE)")
+    view.add_argument("--solver", choices=[s.value for s in SolverName], help="solver (SCENE)")
+    view.add_argument("--substeps", type=_positive_int, metavar="N", help="solver steps per frame (SCENE)")
+    view.set_defaults(func=_cmd_view)
 
     scenes = sub.add_parser("scenes", help="list the bundled scenes")
     scenes.set_defaults(func=_cmd_scenes)
@@ -185,8 +332,11 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (SceneError, ResultError, CommandError) as exc:
+    except (SceneError, ResultError, CommandError, RenderError, ExportError, ViewerError) as exc:
         print(f"clothsim: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except MissingDependencyError as exc:
+        print(f"clothsim: {exc}", file=sys.stderr)
         return EXIT_USAGE
 
 

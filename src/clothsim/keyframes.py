@@ -201,11 +201,7 @@ class RigidMotion:
 
     @property
     def is_static(self) -> bool:
-        return (
-            self.keyframes is None
-            and not np.any(self.velocity)
-            and not np.any(self.angular_velocity)
-        )
+        return self.keyframes is None and not np.any(self.velocity) and not np.any(self.angular_velocity)
 
     def pose(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """(origin [m] (3,), rotation matrix from the shape frame to world (3, 3)) at time t [s]."""

@@ -46,14 +46,27 @@ __all__ = [
     "closest_point_on_triangle",
     "mesh_closest_point",
     "mesh_distance",
+    "mesh_within",
+    "query_stack",
+    "clear_hint",
+    "HINT",
     "FEATURE_FACE",
 ]
 
 BVH_LEAF_SIZE = 4
 """Triangles per BVH leaf (at most)."""
 
-MESH_QUERY_STACK_SIZE = 64
-"""Entries of a query's traversal stack; a balanced tree needs one per level (2^63 triangles)."""
+_STACK_PAIRS = 64
+"""Pending (node, distance^2) pairs a query's traversal can hold; a balanced tree needs one per
+level (up to 2^64 leaves)."""
+
+HINT = 2 * _STACK_PAIRS
+"""Index in a query stack of the nearest triangle of the last closest-point query (or -1): a
+query near the last one starts with the distance to that triangle as its bound, which prunes
+most of the tree. `clear_hint` before querying another mesh collider."""
+
+MESH_QUERY_STACK_SIZE = HINT + 1
+"""float64 entries of a query's scratch (`query_stack`)."""
 
 FEATURE_FACE = 0
 """Feature code of a triangle's interior; 1-3 are the edges ab, bc, ca and 4-6 the vertices a, b, c."""
@@ -94,6 +107,9 @@ def load_collider_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"{path}: malformed OBJ file: no faces (a mesh collider needs 'f' lines)")
     if not np.isfinite(vertices).all():
         raise ValueError(f"{path}: malformed OBJ file: a vertex coordinate is not a finite number")
+    a, b, c = (vertices[faces[:, k]] for k in range(3))
+    if not (np.linalg.norm(np.cross(b - a, c - a), axis=1) > 2.0 * _DEGENERATE_AREA).any():
+        raise ValueError(f"{path}: every triangle has zero area (a mesh collider needs a surface)")
     return vertices, faces
 
 
@@ -238,7 +254,9 @@ def _build_bvh(tri_min, tri_max, centroid, leaf_size):
     return order, bounds[:count].copy(), nodes[:count].copy()
 
 
-def pack_meshes(meshes: list[MeshGeometry]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[int]]:
+def pack_meshes(
+    meshes: list[MeshGeometry],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[int]]:
     """Concatenate meshes into one set of arrays: (tri_vertices, tri_normals, bvh_bounds,
     bvh_nodes, root node of each mesh). With no meshes the arrays are empty (right shapes)."""
     tri_vertices, tri_normals, bounds, nodes, roots = [], [], [], [], []
@@ -270,35 +288,35 @@ def pack_meshes(meshes: list[MeshGeometry]) -> tuple[np.ndarray, np.ndarray, np.
 # Queries (Numba).
 
 
-@njit(cache=True)
-def closest_point_on_triangle(p0, p1, p2, tv):
-    """Closest point of the triangle tv = (a, b, c) (9 numbers) to p, and its feature code.
+@njit(cache=True, inline="always")
+def closest_point_on_triangle(p0, p1, p2, tri_vertices, t):
+    """Closest point of triangle t of tri_vertices (T, 9: corners a, b, c) to p, and its feature.
 
     Voronoi-region tests of Ericson 2005, "Real-Time Collision Detection", section 5.1.5.
     Returns (c0, c1, c2, feature): 0 interior, 1-3 edges ab, bc, ca, 4-6 vertices a, b, c.
     """
-    ax, ay, az = tv[0], tv[1], tv[2]
-    abx, aby, abz = tv[3] - ax, tv[4] - ay, tv[5] - az
-    acx, acy, acz = tv[6] - ax, tv[7] - ay, tv[8] - az
+    ax, ay, az = tri_vertices[t, 0], tri_vertices[t, 1], tri_vertices[t, 2]
+    abx, aby, abz = tri_vertices[t, 3] - ax, tri_vertices[t, 4] - ay, tri_vertices[t, 5] - az
+    acx, acy, acz = tri_vertices[t, 6] - ax, tri_vertices[t, 7] - ay, tri_vertices[t, 8] - az
     apx, apy, apz = p0 - ax, p1 - ay, p2 - az
     d1 = abx * apx + aby * apy + abz * apz
     d2 = acx * apx + acy * apy + acz * apz
     if d1 <= 0.0 and d2 <= 0.0:
         return ax, ay, az, 4
-    bpx, bpy, bpz = p0 - tv[3], p1 - tv[4], p2 - tv[5]
+    bpx, bpy, bpz = p0 - tri_vertices[t, 3], p1 - tri_vertices[t, 4], p2 - tri_vertices[t, 5]
     d3 = abx * bpx + aby * bpy + abz * bpz
     d4 = acx * bpx + acy * bpy + acz * bpz
     if d3 >= 0.0 and d4 <= d3:
-        return tv[3], tv[4], tv[5], 5
+        return tri_vertices[t, 3], tri_vertices[t, 4], tri_vertices[t, 5], 5
     vc = d1 * d4 - d3 * d2
     if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
         v = d1 / (d1 - d3)
         return ax + v * abx, ay + v * aby, az + v * abz, 1
-    cpx, cpy, cpz = p0 - tv[6], p1 - tv[7], p2 - tv[8]
+    cpx, cpy, cpz = p0 - tri_vertices[t, 6], p1 - tri_vertices[t, 7], p2 - tri_vertices[t, 8]
     d5 = abx * cpx + aby * cpy + abz * cpz
     d6 = acx * cpx + acy * cpy + acz * cpz
     if d6 >= 0.0 and d5 <= d6:
-        return tv[6], tv[7], tv[8], 6
+        return tri_vertices[t, 6], tri_vertices[t, 7], tri_vertices[t, 8], 6
     vb = d5 * d2 - d1 * d6
     if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
         w = d2 / (d2 - d6)
@@ -307,9 +325,9 @@ def closest_point_on_triangle(p0, p1, p2, tv):
     if va <= 0.0 and d4 - d3 >= 0.0 and d5 - d6 >= 0.0:
         w = (d4 - d3) / ((d4 - d3) + (d5 - d6))
         return (
-            tv[3] + w * (tv[6] - tv[3]),
-            tv[4] + w * (tv[7] - tv[4]),
-            tv[5] + w * (tv[8] - tv[5]),
+            tri_vertices[t, 3] + w * (tri_vertices[t, 6] - tri_vertices[t, 3]),
+            tri_vertices[t, 4] + w * (tri_vertices[t, 7] - tri_vertices[t, 4]),
+            tri_vertices[t, 5] + w * (tri_vertices[t, 8] - tri_vertices[t, 5]),
             2,
         )
     denom = 1.0 / (va + vb + vc)
@@ -327,47 +345,102 @@ def _box_distance2(bounds, n, p0, p1, p2):
     return d0 * d0 + d1 * d1 + d2 * d2
 
 
+@njit(cache=True, inline="always")
+def query_stack():
+    """Scratch for one thread's mesh queries: MESH_QUERY_STACK_SIZE float64 (allocate once per
+    thread, not per query)."""
+    stack = np.empty(MESH_QUERY_STACK_SIZE)
+    stack[HINT] = -1.0
+    return stack
+
+
+@njit(cache=True, inline="always")
+def clear_hint(stack):
+    """Forget the last nearest triangle (before queries against another collider)."""
+    stack[HINT] = -1.0
+
+
 @njit(cache=True)
 def mesh_closest_point(tri_vertices, bvh_bounds, bvh_nodes, root, p0, p1, p2, max_distance, stack):
     """Nearest point of one mesh to p, searched within max_distance [m].
 
-    stack: int64 scratch of MESH_QUERY_STACK_SIZE entries.
+    Depth first, nearer child first; a pending node is stored with its box's squared distance
+    (stack entries are (node, distance^2) pairs) and skipped when that is no longer below the
+    best distance found, which starts at the distance to the stack's hint triangle (the last
+    query's nearest, see HINT). stack: `query_stack()`; its hint must belong to this mesh.
     Returns (tri, distance^2, c0, c1, c2, feature); tri = -1 when no point is within max_distance.
     """
     best = max_distance * max_distance
     best_tri, best_feature = -1, 0
     b0 = b1 = b2 = 0.0
-    if _box_distance2(bvh_bounds, root, p0, p1, p2) >= best:
+    hint = int(stack[HINT])
+    if hint >= 0:
+        c0, c1, c2, feature = closest_point_on_triangle(p0, p1, p2, tri_vertices, hint)
+        d2 = (p0 - c0) ** 2 + (p1 - c1) ** 2 + (p2 - c2) ** 2
+        if d2 < best:
+            best, best_tri, best_feature = d2, hint, feature
+            b0, b1, b2 = c0, c1, c2
+    d_root = _box_distance2(bvh_bounds, root, p0, p1, p2)
+    if d_root >= best:
+        stack[HINT] = best_tri
         return best_tri, best, b0, b1, b2, best_feature
+    stack[0], stack[1] = root, d_root
+    top = 1
+    while top > 0:
+        top -= 1
+        if stack[2 * top + 1] >= best:
+            continue
+        n = int(stack[2 * top])
+        while bvh_nodes[n, 2] == 0:  # descend to a leaf, keeping the farther children for later
+            near, far = bvh_nodes[n, 0], bvh_nodes[n, 1]
+            d_near = _box_distance2(bvh_bounds, near, p0, p1, p2)
+            d_far = _box_distance2(bvh_bounds, far, p0, p1, p2)
+            if d_far < d_near:
+                near, far, d_near, d_far = far, near, d_far, d_near
+            if d_near >= best:
+                n = -1
+                break
+            if d_far < best:
+                stack[2 * top], stack[2 * top + 1] = far, d_far
+                top += 1
+            n = near
+        if n < 0:
+            continue
+        first = bvh_nodes[n, 0]
+        for t in range(first, first + bvh_nodes[n, 1]):
+            c0, c1, c2, feature = closest_point_on_triangle(p0, p1, p2, tri_vertices, t)
+            d2 = (p0 - c0) ** 2 + (p1 - c1) ** 2 + (p2 - c2) ** 2
+            if d2 < best:
+                best, best_tri, best_feature = d2, t, feature
+                b0, b1, b2 = c0, c1, c2
+    stack[HINT] = best_tri
+    return best_tri, best, b0, b1, b2, best_feature
+
+
+@njit(cache=True)
+def mesh_within(tri_vertices, bvh_bounds, bvh_nodes, root, p0, p1, p2, radius, stack):
+    """True when some point of the mesh is closer than radius [m] to p: the search stops at the
+    first one (detection needs only yes or no). stack: `query_stack()`."""
+    limit = radius * radius
+    if _box_distance2(bvh_bounds, root, p0, p1, p2) >= limit:
+        return False
     stack[0] = root
     top = 1
     while top > 0:
         top -= 1
-        n = stack[top]
-        if _box_distance2(bvh_bounds, n, p0, p1, p2) >= best:
-            continue
+        n = int(stack[2 * top])
         if bvh_nodes[n, 2] == 1:
             first = bvh_nodes[n, 0]
             for t in range(first, first + bvh_nodes[n, 1]):
-                c0, c1, c2, feature = closest_point_on_triangle(p0, p1, p2, tri_vertices[t])
-                d2 = (p0 - c0) ** 2 + (p1 - c1) ** 2 + (p2 - c2) ** 2
-                if d2 < best:
-                    best, best_tri, best_feature = d2, t, feature
-                    b0, b1, b2 = c0, c1, c2
+                c0, c1, c2, _ = closest_point_on_triangle(p0, p1, p2, tri_vertices, t)
+                if (p0 - c0) ** 2 + (p1 - c1) ** 2 + (p2 - c2) ** 2 < limit:
+                    return True
             continue
-        left, right = bvh_nodes[n, 0], bvh_nodes[n, 1]
-        dl = _box_distance2(bvh_bounds, left, p0, p1, p2)
-        dr = _box_distance2(bvh_bounds, right, p0, p1, p2)
-        near, far, d_near, d_far = left, right, dl, dr
-        if dr < dl:
-            near, far, d_near, d_far = right, left, dr, dl
-        if d_far < best:
-            stack[top] = far
-            top += 1
-        if d_near < best:
-            stack[top] = near
-            top += 1
-    return best_tri, best, b0, b1, b2, best_feature
+        for child in (bvh_nodes[n, 1], bvh_nodes[n, 0]):
+            if _box_distance2(bvh_bounds, child, p0, p1, p2) < limit:
+                stack[2 * top] = child
+                top += 1
+    return False
 
 
 @njit(cache=True)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import tomllib
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, is_dataclass
 from enum import Enum, StrEnum
 from pathlib import Path
 from typing import Any
@@ -25,8 +25,16 @@ __all__ = [
     "ClothShape",
     "SimulationSettings",
     "ClothSpec",
+    "ColliderSpec",
     "SphereSpec",
     "PlaneSpec",
+    "BoxSpec",
+    "CapsuleSpec",
+    "CylinderSpec",
+    "MeshSpec",
+    "KeyframeSpec",
+    "PinSpec",
+    "PinKeyframeSpec",
     "OutputSettings",
     "RenderSettings",
     "Scene",
@@ -233,6 +241,8 @@ class ClothSpec:
         material: preset name; `overrides` replaces single fields of it.
         overrides: material fields given in the scene (density, stretch_stiffness, ...).
         pinned: vertex indices, or grid names ("corner-x0z0", "edge-x1", ...).
+        self_collision: keep the cloth from passing through itself (`clothsim.self_collision`);
+            default false (see the README: the stage still has known failures).
     """
 
     shape: ClothShape = ClothShape.GRID
@@ -245,13 +255,58 @@ class ClothSpec:
     material: str = "cotton"
     overrides: Mapping[str, float] = field(default_factory=dict)
     pinned: tuple = ()
+    self_collision: bool = False
 
     def resolved_material(self) -> Material:
         return MATERIAL_PRESETS[self.material].with_overrides(**dict(self.overrides))
 
 
 @dataclass(frozen=True)
-class SphereSpec:
+class KeyframeSpec:
+    """`[[colliders.keyframes]]`: a collider's pose at one time. Between keyframes the position
+    is interpolated linearly and the rotation by slerp; before the first and after the last
+    keyframe the collider holds that keyframe's pose.
+
+    Attributes:
+        time: [s], >= 0, increasing from one keyframe to the next.
+        position: where the collider's origin (its center, point or translate) is [m]; default
+            the collider's own.
+        rotation: the collider's orientation as a rotation vector (axis times angle [rad]);
+            default the collider's own `rotation`.
+    """
+
+    time: float
+    position: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rotation: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ColliderSpec:
+    """The keys every collider shape has (all optional, keyword-only in Python).
+
+    A collider is a shape in its own frame, placed at its origin (center, point or translate)
+    and turned by `rotation`; it moves with constant `velocity` and `angular_velocity` (about
+    its origin), or along `keyframes`, not both.
+
+    Attributes:
+        thickness: extra distance [m] that contact keeps between the cloth and this collider,
+            on top of the cloth's own thickness (a thin sheet with thickness 0.005 acts as a
+            1 cm slab).
+        rotation: orientation at t = 0 as a rotation vector (axis times angle [rad]).
+        velocity: linear velocity of the origin [m/s].
+        angular_velocity: angular velocity about the origin [rad/s], world axes.
+        keyframes: poses over time (KeyframeSpec, ...), instead of velocity and angular_velocity.
+    """
+
+    thickness: float = 0.0
+    rotation: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    angular_velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    keyframes: tuple[KeyframeSpec, ...] = ()
+
+
+@dataclass(frozen=True)
+class SphereSpec(ColliderSpec):
     """`[[colliders]] shape = "sphere"`: centre [m], radius [m], Coulomb friction coefficient."""
 
     center: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -261,13 +316,95 @@ class SphereSpec:
 
 
 @dataclass(frozen=True)
-class PlaneSpec:
+class PlaneSpec(ColliderSpec):
     """`[[colliders]] shape = "plane"`: a point on it [m], the unit normal pointing to the free side."""
 
     point: tuple[float, float, float] = (0.0, 0.0, 0.0)
     normal: tuple[float, float, float] = (0.0, 1.0, 0.0)
     friction: float = 0.5
     shape: str = "plane"
+
+
+@dataclass(frozen=True)
+class BoxSpec(ColliderSpec):
+    """`[[colliders]] shape = "box"`: an oriented box; centre [m], full edge lengths along its
+    own x, y, z axes [m] (turned by `rotation`), Coulomb friction coefficient."""
+
+    center: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    size: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    friction: float = 0.4
+    shape: str = "box"
+
+
+@dataclass(frozen=True)
+class CapsuleSpec(ColliderSpec):
+    """`[[colliders]] shape = "capsule"`: the points within `radius` [m] of a segment of `length`
+    [m] through `center` [m] along `axis` (then turned by `rotation`)."""
+
+    center: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    radius: float = 0.1
+    length: float = 0.5
+    axis: tuple[float, float, float] = (0.0, 1.0, 0.0)
+    friction: float = 0.4
+    shape: str = "capsule"
+
+
+@dataclass(frozen=True)
+class CylinderSpec(ColliderSpec):
+    """`[[colliders]] shape = "cylinder"`: a solid cylinder with flat caps; centre [m], radius
+    [m], height [m] along `axis` (then turned by `rotation`)."""
+
+    center: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    radius: float = 0.1
+    height: float = 0.5
+    axis: tuple[float, float, float] = (0.0, 1.0, 0.0)
+    friction: float = 0.4
+    shape: str = "cylinder"
+
+
+@dataclass(frozen=True)
+class MeshSpec(ColliderSpec):
+    """`[[colliders]] shape = "mesh"`: a triangle mesh from an OBJ file (relative paths are
+    relative to the scene file), scaled by `scale` about the file's origin, turned by `rotation`
+    and placed with that origin at `translate` [m]. A closed mesh is a solid; an open one (a
+    sheet) is a surface the cloth stays on one side of."""
+
+    mesh: str = ""
+    translate: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    scale: float = 1.0
+    friction: float = 0.4
+    shape: str = "mesh"
+
+
+@dataclass(frozen=True)
+class PinKeyframeSpec:
+    """`[[pins.keyframes]]`: where a pin's vertices are at one time (exactly one of `offset` and
+    `position`). Between keyframes the targets move in straight lines at constant speed.
+
+    Attributes:
+        time: [s], >= 0, increasing from one keyframe to the next.
+        offset: displacement of every vertex of the pin from its rest position [m].
+        position: where the centroid of the pin's vertices is [m] (they keep their rest shape).
+    """
+
+    time: float
+    offset: tuple[float, float, float] | None = None
+    position: tuple[float, float, float] | None = None
+
+
+@dataclass(frozen=True)
+class PinSpec:
+    """`[[pins]]`: cloth vertices held on a keyframed path (animated pins). The vertices are
+    pinned (inverse mass 0): the cloth follows them, they never follow the cloth.
+
+    Attributes:
+        vertices: vertex indices or grid names ("corner-x1z1", "edge-z0", ...).
+        keyframes: the path (PinKeyframeSpec, ...); before the first keyframe the vertices hold
+            its target, after the last one the last target.
+    """
+
+    vertices: tuple = ()
+    keyframes: tuple[PinKeyframeSpec, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -296,7 +433,23 @@ _CLOTH_KEYS = [
     _Key("velocity", _vector(3), (0.0, 0.0, 0.0)),
     _Key("material", _material_name, "cotton"),
     _Key("pinned", _pin_list, ()),
+    _Key("self_collision", lambda x: _boolean(x), False),  # _boolean is defined with the [render] keys
 ] + [_Key(name, _number, None) for name in _MATERIAL_KEYS]
+
+
+def _table_list(x: Any) -> tuple:
+    if not isinstance(x, (list, tuple)) or not all(isinstance(v, Mapping) for v in x):
+        raise _Bad("an array of tables")
+    return tuple(x)
+
+
+_COLLIDER_COMMON_KEYS = [
+    _Key("thickness", _nonnegative, 0.0),
+    _Key("rotation", _vector(3), (0.0, 0.0, 0.0)),
+    _Key("velocity", _vector(3), (0.0, 0.0, 0.0)),
+    _Key("angular_velocity", _vector(3), (0.0, 0.0, 0.0)),
+    _Key("keyframes", _table_list, ()),
+]
 
 COLLIDER_SCHEMAS: dict[str, tuple[type, list[_Key]]] = {
     "sphere": (
@@ -315,8 +468,63 @@ COLLIDER_SCHEMAS: dict[str, tuple[type, list[_Key]]] = {
             _Key("friction", _nonnegative, 0.5),
         ],
     ),
+    "box": (
+        BoxSpec,
+        [
+            _Key("center", _vector(3), (0.0, 0.0, 0.0)),
+            _Key("size", _vector(3, _positive, "numbers > 0")),
+            _Key("friction", _nonnegative, 0.4),
+        ],
+    ),
+    "capsule": (
+        CapsuleSpec,
+        [
+            _Key("center", _vector(3), (0.0, 0.0, 0.0)),
+            _Key("radius", _positive),
+            _Key("length", _nonnegative),
+            _Key("axis", _unit_vector, (0.0, 1.0, 0.0)),
+            _Key("friction", _nonnegative, 0.4),
+        ],
+    ),
+    "cylinder": (
+        CylinderSpec,
+        [
+            _Key("center", _vector(3), (0.0, 0.0, 0.0)),
+            _Key("radius", _positive),
+            _Key("height", _positive),
+            _Key("axis", _unit_vector, (0.0, 1.0, 0.0)),
+            _Key("friction", _nonnegative, 0.4),
+        ],
+    ),
+    "mesh": (
+        MeshSpec,
+        [
+            _Key("mesh", _string),
+            _Key("translate", _vector(3), (0.0, 0.0, 0.0)),
+            _Key("scale", _positive, 1.0),
+            _Key("friction", _nonnegative, 0.4),
+        ],
+    ),
 }
-"""Collider shapes by scene name: the spec dataclass and its keys (besides `shape`)."""
+"""Collider shapes by scene name: the spec dataclass and its keys (besides `shape`); every shape
+also has the keys of `_COLLIDER_COMMON_KEYS` (ColliderSpec)."""
+
+_COLLIDER_ORIGIN_KEY = {"plane": "point", "mesh": "translate"}
+"""The key that places a collider's origin, where it is not `center`."""
+
+_KEYFRAME_KEYS = [
+    _Key("time", _nonnegative),
+    _Key("position", _vector(3), None),
+    _Key("rotation", _vector(3), None),
+]
+
+_PIN_KEYS = [_Key("vertices", _pin_list), _Key("keyframes", _table_list)]
+
+_PIN_KEYFRAME_KEYS = [
+    _Key("time", _nonnegative),
+    _Key("offset", _vector(3), None),
+    _Key("position", _vector(3), None),
+]
 
 _OUTPUT_KEYS = [_Key("directory", _string, "out/scene")]
 
@@ -465,7 +673,7 @@ def _read_render(raw: Any, origin: str) -> RenderSettings:
     return RenderSettings(**values)
 
 
-_TABLES = ("simulation", "cloth", "colliders", "output", "render")
+_TABLES = ("simulation", "cloth", "colliders", "pins", "output", "render")
 
 
 def grid_pin_names(nx: int, nz: int) -> dict[str, list[int]]:
@@ -490,7 +698,9 @@ class Scene:
     Attributes:
         simulation: time, gravity and solver settings.
         cloth: the cloth.
-        colliders: collider specs (SphereSpec, PlaneSpec, ...).
+        colliders: collider specs (SphereSpec, PlaneSpec, BoxSpec, CapsuleSpec, CylinderSpec,
+            MeshSpec).
+        pins: animated pins (PinSpec, ...): cloth vertices that follow keyframed paths.
         output: where results go.
         render: how rendered images and videos look (`[render]`).
         source: the file it was loaded from, if any (used in error messages and for relative
@@ -500,6 +710,7 @@ class Scene:
     simulation: SimulationSettings = field(default_factory=SimulationSettings)
     cloth: ClothSpec = field(default_factory=ClothSpec)
     colliders: tuple = ()
+    pins: tuple = ()
     output: OutputSettings = field(default_factory=OutputSettings)
     render: RenderSettings = field(default_factory=RenderSettings)
     source: str | None = None
@@ -513,6 +724,9 @@ class Scene:
                 return v.value
             if isinstance(v, tuple):
                 return [plain(x) for x in v]
+            if is_dataclass(v):  # keyframes, pins
+                items = ((f.name, getattr(v, f.name)) for f in fields(v))
+                return {name: plain(x) for name, x in items if x is not None}
             return v
 
         sim = {f.name: plain(getattr(self.simulation, f.name)) for f in fields(self.simulation)}
@@ -523,7 +737,7 @@ class Scene:
         cloth = {k: v for k, v in cloth.items() if v is not None}
         cloth.update(dict(self.cloth.overrides))
         colliders = [{f.name: plain(getattr(c, f.name)) for f in fields(c)} for c in self.colliders]
-        return {
+        out = {
             "simulation": sim,
             "cloth": cloth,
             "colliders": colliders,
@@ -534,6 +748,9 @@ class Scene:
                 if getattr(self.render, f.name) is not None
             },
         }
+        if self.pins:
+            out["pins"] = [plain(p) for p in self.pins]
+        return out
 
     @classmethod
     def from_dict(
@@ -554,12 +771,20 @@ class Scene:
         if not isinstance(raw_colliders, list):
             raise SceneError(f"{origin}: colliders must be an array of tables ([[colliders]])")
         colliders = tuple(
-            _read_collider(raw, f"[[colliders]] #{i + 1}", origin) for i, raw in enumerate(raw_colliders)
+            _read_collider(raw, f"[[colliders]] #{i + 1}", origin, base_dir)
+            for i, raw in enumerate(raw_colliders)
         )
+        pins = _read_pins(data.get("pins", []), origin, cloth)
         output = OutputSettings(**_read_table(data.get("output", {}), _OUTPUT_KEYS, "[output]", origin))
         render = _read_render(data.get("render", {}), origin)
         return cls(
-            simulation=sim, cloth=cloth, colliders=colliders, output=output, render=render, source=source
+            simulation=sim,
+            cloth=cloth,
+            colliders=colliders,
+            pins=pins,
+            output=output,
+            render=render,
+            source=source,
         )
 
     def validated(self) -> Scene:
@@ -582,7 +807,7 @@ def _read_cloth(raw: Any, origin: str, base_dir: Path | None) -> ClothSpec:
         path = Path(values["mesh"])
         if not path.is_absolute() and base_dir is not None:
             path = base_dir / path
-        values["mesh"] = str(path)
+        values["mesh"] = str(path.resolve())
         # Imported here, not at module level: scene parsing must not depend on the builders.
         from clothsim.cloth import load_obj_mesh
 
@@ -610,7 +835,7 @@ def _read_cloth(raw: Any, origin: str, base_dir: Path | None) -> ClothSpec:
     return ClothSpec(**values, overrides=overrides)
 
 
-def _read_collider(raw: Any, where: str, origin: str):
+def _read_collider(raw: Any, where: str, origin: str, base_dir: Path | None = None):
     if not isinstance(raw, Mapping):
         raise SceneError(f"{origin}: {where} must be a table")
     shape = raw.get("shape")
@@ -619,7 +844,111 @@ def _read_collider(raw: Any, where: str, origin: str):
         raise SceneError(f"{origin}: {where} shape = {shape!r}: must be one of {allowed}")
     spec_type, keys = COLLIDER_SCHEMAS[shape]
     rest = {k: v for k, v in raw.items() if k != "shape"}
-    return spec_type(**_read_table(rest, keys, f'{where} (shape = "{shape}")', origin))
+    where = f'{where} (shape = "{shape}")'
+    values = _read_table(rest, keys + _COLLIDER_COMMON_KEYS, where, origin)
+    if shape == "mesh":
+        values["mesh"] = _check_collider_mesh(values["mesh"], where, origin, base_dir)
+    values["keyframes"] = _read_keyframes(values, _COLLIDER_ORIGIN_KEY.get(shape, "center"), where, origin)
+    return spec_type(**values)
+
+
+def _read_keyframes(values: dict[str, Any], origin_key: str, where: str, origin: str) -> tuple:
+    keyframes = []
+    for k, raw in enumerate(values["keyframes"]):
+        kf = _read_table(raw, _KEYFRAME_KEYS, f"{where} keyframes #{k + 1}", origin)
+        if keyframes and kf["time"] <= keyframes[-1].time:
+            raise SceneError(
+                f"{origin}: {where} keyframes #{k + 1} time = {kf['time']!r}: must be greater than "
+                f"the time of keyframe #{k} ({keyframes[-1].time!r})"
+            )
+        position = values[origin_key] if kf["position"] is None else kf["position"]
+        rotation = values["rotation"] if kf["rotation"] is None else kf["rotation"]
+        keyframes.append(KeyframeSpec(kf["time"], tuple(position), tuple(rotation)))
+    if keyframes:
+        for name in ("velocity", "angular_velocity"):
+            if any(values[name]):
+                raise SceneError(
+                    f"{origin}: {where} {name} = {list(values[name])!r}: must be [0, 0, 0] (or left "
+                    "out) when the collider has keyframes; a keyframed collider's motion is its keyframes'"
+                )
+    return tuple(keyframes)
+
+
+def _check_collider_mesh(value: str, where: str, origin: str, base_dir: Path | None) -> str:
+    """The mesh file's absolute path, after checking that it reads as a triangle mesh."""
+    from clothsim.mesh_collider import load_collider_mesh
+
+    path = Path(value)
+    if not path.is_absolute() and base_dir is not None:
+        path = base_dir / path
+    try:
+        load_collider_mesh(path)
+    except ValueError as exc:
+        raise SceneError(f"{origin}: {where} mesh = {value!r}: {exc}") from None
+    return str(path.resolve())
+
+
+def _cloth_vertex_names(cloth: ClothSpec) -> tuple[int, dict[str, list[int]]]:
+    """(vertex count, named vertex sets) of the scene's cloth."""
+    if cloth.shape is ClothShape.MESH:
+        from clothsim.cloth import load_obj_mesh
+
+        return len(load_obj_mesh(cloth.mesh)[0]), {}
+    nx, nz = cloth.resolution
+    return nx * nz, grid_pin_names(nx, nz)
+
+
+def _read_pins(raw_pins: Any, origin: str, cloth: ClothSpec) -> tuple:
+    if not isinstance(raw_pins, list):
+        raise SceneError(f"{origin}: pins must be an array of tables ([[pins]])")
+    if not raw_pins:
+        return ()
+    count, names = _cloth_vertex_names(cloth)
+
+    def indices(refs, where: str) -> set[int]:
+        out: set[int] = set()
+        for ref in refs:
+            if isinstance(ref, str) and ref not in names:
+                allowed = ", ".join(names) if names else "vertex indices only for a mesh cloth"
+                raise SceneError(f"{origin}: {where} vertices has unknown name {ref!r}; allowed: {allowed}")
+            if isinstance(ref, int) and ref >= count:
+                raise SceneError(
+                    f"{origin}: {where} vertices has vertex index {ref}; the cloth has {count} "
+                    f"vertices (0 to {count - 1})"
+                )
+            out.update(names[ref] if isinstance(ref, str) else [ref])
+        return out
+
+    taken = {v: "[cloth] pinned" for v in indices(cloth.pinned, "[cloth] pinned")}
+    pins = []
+    for p, raw in enumerate(raw_pins):
+        where = f"[[pins]] #{p + 1}"
+        values = _read_table(raw, _PIN_KEYS, where, origin)
+        if not values["vertices"]:
+            raise SceneError(f"{origin}: {where} vertices = []: must name at least one vertex")
+        for v in sorted(indices(values["vertices"], where)):
+            if v in taken:
+                raise SceneError(
+                    f"{origin}: {where} vertices: vertex {v} is already held by {taken[v]}; "
+                    "a vertex can follow only one pin"
+                )
+            taken[v] = where
+        if not values["keyframes"]:
+            raise SceneError(f"{origin}: {where} keyframes = []: must have at least one keyframe")
+        keyframes = []
+        for k, raw_kf in enumerate(values["keyframes"]):
+            kf_where = f"{where} keyframes #{k + 1}"
+            kf = _read_table(raw_kf, _PIN_KEYFRAME_KEYS, kf_where, origin)
+            if (kf["offset"] is None) == (kf["position"] is None):
+                raise SceneError(f"{origin}: {kf_where} must have exactly one of the keys offset, position")
+            if keyframes and kf["time"] <= keyframes[-1].time:
+                raise SceneError(
+                    f"{origin}: {kf_where} time = {kf['time']!r}: must be greater than the time of "
+                    f"keyframe #{k} ({keyframes[-1].time!r})"
+                )
+            keyframes.append(PinKeyframeSpec(**kf))
+        pins.append(PinSpec(vertices=values["vertices"], keyframes=tuple(keyframes)))
+    return tuple(pins)
 
 
 def load_scene(path: str | Path) -> Scene:

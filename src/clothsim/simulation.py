@@ -13,8 +13,10 @@ from clothsim.cloth import build_cloth
 from clothsim.colliders import build_colliders
 from clothsim.contact import Contacts
 from clothsim.model import Model, build_model
+from clothsim.pins import build_pin_paths
 from clothsim.results import ResultWriter
 from clothsim.scene import Precision, Scene, SceneError
+from clothsim.self_collision import SelfCollision
 from clothsim.solvers import make_solver
 from clothsim.state import State
 
@@ -31,7 +33,7 @@ class SimulationError(RuntimeError):
 
 def _pinned_indices(scene: Scene, names: dict[str, list[int]]) -> np.ndarray:
     out: list[int] = []
-    for pin in scene.cloth.pinned:
+    for pin in scene.cloth.pinned + tuple(v for path in scene.pins for v in path.vertices):
         out.extend(names[pin] if isinstance(pin, str) else [pin])
     return np.unique(np.asarray(out, dtype=np.int64))
 
@@ -49,6 +51,8 @@ class Simulation:
         state: current `State`.
         substeps: solver steps per frame.
         frame: frames simulated so far.
+        colliders: the colliders (`clothsim.colliders.ColliderSet`), posed for the current substep.
+        pin_paths: the animated pins (`clothsim.pins.PinPaths`).
     """
 
     def __init__(self, scene: Scene):
@@ -64,14 +68,17 @@ class Simulation:
             gravity=sim.gravity,
             dtype=dtype,
         )
+        self.pin_paths = build_pin_paths(self.scene.pins, topology.rest_q, topology.pin_names())
         self.colliders = build_colliders(self.scene.colliders)
         self.contacts = Contacts.allocate(self.colliders, self.model.particle_count)
         self.solver = make_solver(sim.solver, self.model)
+        self.solver.self_collision = SelfCollision(self.model, enabled=self.scene.cloth.self_collision)
         self.frame_dt = 1.0 / sim.fps
         self.substeps = sim.substeps or self.solver.default_substeps(self.model, self.frame_dt)
         self.state = State(self.model.particle_rest_q.copy(), np.zeros_like(self.model.particle_rest_q))
         self.state.particle_qd[:] = np.asarray(self.scene.cloth.velocity, dtype)
         self.state.particle_qd[self.pinned] = 0.0
+        self.pin_paths.apply(self.state, 0.0, 0.0)
         self._next = self.state.copy()
         self.frame = 0
         self.time = 0.0
@@ -97,10 +104,18 @@ class Simulation:
         """Frames the scene asks for (after the initial frame)."""
         return self.scene.simulation.frame_count
 
+    @property
+    def has_animated_pins(self) -> bool:
+        """True when some pinned vertices follow keyframed paths ([[pins]]) instead of staying put."""
+        return bool(self.pin_paths.paths)
+
     # ---- stepping --------------------------------------------------------------------------
     def substep(self, dt: float | None = None) -> None:
         """Advance one solver step of dt [s] (default: frame time / substeps)."""
         dt = self.frame_dt / self.substeps if dt is None else dt
+        # Moving colliders and animated pins: their poses at the substep's start and end.
+        self.colliders.update(self.time, self.time + dt)
+        self.pin_paths.apply(self.state, self.time, self.time + dt)
         self.solver.step(self.model, self.state, self._next, self.contacts, dt)
         self.state, self._next = self._next, self.state
         self.time += dt

@@ -13,11 +13,11 @@ import numpy as np
 
 from clothsim.scene import RenderSettings, Scene
 
-__all__ = ["Camera", "look_at", "perspective", "orthographic", "up_direction", "frame_camera", "scene_bounds"]
+__all__ = ["Camera", "look_at", "perspective", "orthographic", "up_direction", "frame_camera"]
 
-FRAMING_MARGIN = 1.08
+FRAMING_MARGIN = 1.05
 """The default camera stands this much further back than the closest distance at which the framed
-bounds just touch the image border, so the scene keeps a small border."""
+points just touch the image border, so the scene keeps a small border."""
 
 VIEW_DIRECTION = (0.55, 0.45, 1.0)
 """Direction from the framed scene's centre to the default camera, in the (right, up, front)
@@ -28,8 +28,8 @@ GROUND_REACH = 6.0
 drawn out to this, fading into the background."""
 
 NEAR_FAR_RATIO = 1e-4
-"""near = far * NEAR_FAR_RATIO: with a 24-bit depth buffer this resolves depth differences of
-about a micrometre at a metre, far finer than any cloth thickness."""
+"""near = far * NEAR_FAR_RATIO. A 24-bit depth buffer then resolves z^2 / (near 2^24): 0.2 mm at
+2 m from a camera whose far plane is 15 m away, finer than a cloth's contact thickness."""
 
 EPSILON = 1e-9
 
@@ -79,35 +79,6 @@ def up_direction(scene: Scene) -> np.ndarray:
     return -g / np.linalg.norm(g) if np.linalg.norm(g) > EPSILON else np.array([0.0, 1.0, 0.0])
 
 
-def scene_bounds(scene: Scene, cloth_positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Box [m] around what the default camera shows: the cloth, every bounded collider, and their
-    footprint on each plane collider (where the cloth lands and the shadows fall).
-
-    Args:
-        scene: the scene (its colliders).
-        cloth_positions: cloth vertices [m], shape (V, 3) or (frames, V, 3).
-
-    Returns:
-        (lower, upper) corners, float64 (3,) each.
-    """
-    from clothsim.render.geometry import collider_bounds
-
-    points = [np.asarray(cloth_positions, np.float64).reshape(-1, 3)]
-    for spec in scene.colliders:
-        box = collider_bounds(spec)
-        if box is not None:
-            points.append(np.array(box))
-    points = np.concatenate(points)
-    points = points[np.isfinite(points).all(axis=1)]
-    for spec in scene.colliders:
-        if spec.shape == "plane":
-            n = _normalize(np.asarray(spec.normal, np.float64))
-            p0 = np.asarray(spec.point, np.float64)
-            above = (points - p0) @ n
-            points = np.concatenate([points, points - np.outer(above, n)])
-    return points.min(axis=0), points.max(axis=0)
-
-
 @dataclass(frozen=True)
 class Camera:
     """A pinhole camera.
@@ -134,23 +105,21 @@ class Camera:
         return perspective(self.fov, aspect, self.near, self.far)
 
 
-def frame_camera(
-    settings: RenderSettings, up: np.ndarray, lower: np.ndarray, upper: np.ndarray
-) -> Camera:
-    """The camera of `settings`, with what it leaves unset chosen to frame the box [lower, upper].
+def frame_camera(settings: RenderSettings, up: np.ndarray, points: np.ndarray) -> Camera:
+    """The camera of `settings`, with what it leaves unset chosen to frame `points` [m], (N, 3).
 
-    Unset target: the box's centre. Unset position: along `VIEW_DIRECTION` from the target, at the
-    smallest distance at which all eight corners of the box lie inside the view, times
-    `FRAMING_MARGIN`.
+    Unset position: looking along -`VIEW_DIRECTION`, at the smallest distance at which every point
+    lies inside the view, times `FRAMING_MARGIN`; with the target unset as well, the target is
+    also moved sideways and up or down so that the points sit in the middle of the image. Unset
+    target with a set position: the centre of the points' bounding box.
     """
-    lower, upper = np.asarray(lower, np.float64), np.asarray(upper, np.float64)
-    centre = (lower + upper) / 2
-    target = np.asarray(settings.camera_target if settings.camera_target is not None else centre, np.float64)
+    points = np.asarray(points, np.float64).reshape(-1, 3)
+    centre = (points.min(axis=0) + points.max(axis=0)) / 2
+    given_target = settings.camera_target is not None
+    target = np.asarray(settings.camera_target if given_target else centre, np.float64)
     width, height = settings.resolution
     tan_y = math.tan(math.radians(settings.fov) / 2)
     tan_x = tan_y * width / height
-    corners = np.array([[x, y, z] for x in (lower[0], upper[0]) for y in (lower[1], upper[1]) for z in
-                        (lower[2], upper[2])])
     if settings.camera_position is not None:
         eye = np.asarray(settings.camera_position, np.float64)
     else:
@@ -161,13 +130,22 @@ def frame_camera(
         back = _normalize(a * right + b * up + c * front)  # from the target towards the eye
         cam_right = _normalize(np.cross(-back, up))
         cam_up = np.cross(cam_right, -back)
-        rel = corners - target
-        x, y, depth = rel @ cam_right, rel @ cam_up, rel @ back
-        # A corner at depth z towards the camera is inside the view when |x| <= (D - z) tan_x.
-        distance = float(np.max(np.concatenate([np.abs(x) / tan_x + depth, np.abs(y) / tan_y + depth])))
-        distance = max(distance, EPSILON) * FRAMING_MARGIN
-        eye = target + distance * back
-    reach = float(np.max(np.linalg.norm(corners - eye, axis=1)))
-    far = GROUND_REACH * reach  # the ground plane reaches beyond the framed box
+        rel = points - target
+        depth = rel @ back
+        # A point at (x, y) across the view and z towards the camera is inside the view of a
+        # camera at distance D whose target moved by (tx, ty) when |x - tx| <= (D - z) tan_x and
+        # |y - ty| <= (D - z) tan_y. The least D over tx is (A + B) / 2 at tx = tan_x (A - B) / 2,
+        # with A = max(x / tan_x + z) and B = max(-x / tan_x + z); the same for y.
+        distance, shift = 0.0, np.zeros(3)
+        for axis, tan in ((cam_right, tan_x), (cam_up, tan_y)):
+            across = rel @ axis / tan
+            high, low = float(np.max(across + depth)), float(np.max(-across + depth))
+            distance = max(distance, (high + low) / 2)
+            if not given_target:
+                shift += axis * tan * (high - low) / 2
+        target = target + shift
+        eye = target + max(distance, EPSILON) * FRAMING_MARGIN * back
+    reach = float(np.max(np.linalg.norm(points - eye, axis=1)))
+    far = GROUND_REACH * reach  # the ground plane reaches beyond the framed points
     near = far * NEAR_FAR_RATIO
     return Camera(tuple(eye), tuple(target), tuple(up), settings.fov, near, far)

@@ -1,10 +1,9 @@
-"""Triangle meshes of the colliders, for drawing and for export, through a registry keyed by shape.
+"""The scene's colliders as triangle meshes, for drawing and export, through a registry keyed by shape.
 
-Every collider shape of a scene gets a mesh: spheres and planes have exact builders here; other
-shapes use the builder registered for them with `register_collider_mesh`, and a shape with none
-is meshed from its signed distance (the same function the contact code uses) by surface nets
-inside the region the camera shows, so that a new collider shape is drawn from the day it can
-collide.
+Each collider is meshed once in its own frame (the frame its signed distance is written in, see
+`clothsim.colliders`) and placed at every frame by its rigid pose at that time, so moving and
+keyframed colliders are drawn where the cloth met them. Planes, being unbounded, are cut to a
+square around the part of the scene the camera shows.
 """
 
 from __future__ import annotations
@@ -13,26 +12,39 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
 __all__ = [
     "TriangleMesh",
+    "ColliderGeometry",
+    "SceneGeometry",
     "COLLIDER_MESHES",
     "register_collider_mesh",
-    "collider_mesh",
-    "collider_bounds",
+    "scene_geometry",
     "vertex_normals",
     "SPHERE_SUBDIVISIONS",
-    "SDF_MESH_CELLS",
+    "ROUND_SEGMENTS",
+    "MESH_CREASE_ANGLE",
+    "GROUND_EXTENT",
+    "BOUNDS_TIME_SAMPLES",
 ]
 
 SPHERE_SUBDIVISIONS = 4
 """Icosphere subdivisions of a sphere collider (2,562 vertices): its silhouette deviates from the
-true circle by less than 0.1 % of the radius."""
+true circle by about 0.1 % of the radius."""
 
-SDF_MESH_CELLS = 64
-"""Cells along the longest side of the region meshed from a signed distance (shapes without a
-builder of their own)."""
+ROUND_SEGMENTS = 48
+"""Segments around capsules and cylinders."""
+
+MESH_CREASE_ANGLE = 0.5
+"""[rad] (29 degrees): mesh colliders are shaded smooth across edges with a smaller dihedral angle,
+sharp across larger ones."""
+
+GROUND_EXTENT = 4.0
+"""Planes are drawn as squares of this many scene radii (half-size) around the framed scene."""
+
+BOUNDS_TIME_SAMPLES = 16
+"""Times, evenly spread over the scene's duration, at which moving colliders are placed to find
+the box the default camera frames."""
 
 
 @dataclass(frozen=True)
@@ -49,10 +61,38 @@ class TriangleMesh:
     normals: np.ndarray
     faces: np.ndarray
 
+    def transformed(self, matrix: np.ndarray) -> TriangleMesh:
+        """This mesh moved by a rigid 4x4 transform."""
+        r, t = matrix[:3, :3], matrix[:3, 3]
+        return _mesh(self.vertices @ r.T + t, self.normals @ r.T, self.faces)
+
+
+def _mesh(vertices, normals, faces) -> TriangleMesh:
+    return TriangleMesh(
+        np.ascontiguousarray(vertices, np.float32),
+        np.ascontiguousarray(normals, np.float32),
+        np.ascontiguousarray(faces, np.int32),
+    )
+
+
+def _from_trimesh(mesh) -> TriangleMesh:
+    return _mesh(mesh.vertices, mesh.vertex_normals, mesh.faces)
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """Area-weighted unit vertex normals of a triangle mesh, float32 (V, 3); zero where undefined."""
+    from clothsim.solvers.common import vertex_normals as kernel
+
+    out = np.empty((len(vertices), 3), np.float32) if out is None else out
+    kernel(np.ascontiguousarray(vertices, np.float32), np.ascontiguousarray(faces, np.int32), out)
+    return out
+
+
+# ---- one builder per shape, in the collider's own frame -------------------------------------
 
 MeshBuilder = Callable[..., TriangleMesh]
-"""builder(spec, *, centre, extent) -> TriangleMesh; centre [m] and extent [m] describe the region
-the camera shows (unbounded shapes such as planes are cut to it)."""
+"""builder(spec, *, centre, extent) -> TriangleMesh in the collider's frame; centre [m] (in that
+frame) and extent [m] give the region the camera shows, to which unbounded shapes are cut."""
 
 COLLIDER_MESHES: dict[str, MeshBuilder] = {}
 """Mesh builders by collider shape name (the scene's `shape = "..."`)."""
@@ -68,174 +108,221 @@ def register_collider_mesh(shape: str) -> Callable[[MeshBuilder], MeshBuilder]:
     return register
 
 
-def _mesh(vertices, normals, faces) -> TriangleMesh:
-    return TriangleMesh(
-        np.ascontiguousarray(vertices, np.float32),
-        np.ascontiguousarray(normals, np.float32),
-        np.ascontiguousarray(faces, np.int32),
-    )
-
-
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-    """Area-weighted unit vertex normals of a triangle mesh, float32 (V, 3); zero where undefined."""
-    from clothsim.solvers.common import vertex_normals as kernel
-
-    out = np.empty((len(vertices), 3), np.float32) if out is None else out
-    kernel(np.ascontiguousarray(vertices, np.float32), np.ascontiguousarray(faces, np.int32), out)
-    return out
+_Z_TO_Y = np.array([[1.0, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 0], [0, 0, 0, 1]])
+"""Turns trimesh's z-axis primitives onto the y axis that capsules and cylinders use."""
 
 
 @register_collider_mesh("sphere")
-def sphere_mesh(spec, *, centre=None, extent=None) -> TriangleMesh:
+def sphere_mesh(spec, **_) -> TriangleMesh:
     import trimesh
 
     unit = trimesh.creation.icosphere(subdivisions=SPHERE_SUBDIVISIONS, radius=1.0)
     normals = np.asarray(unit.vertices)
-    return _mesh(normals * spec.radius + np.asarray(spec.center), normals, unit.faces)
+    return _mesh(normals * spec.radius, normals, unit.faces)
+
+
+@register_collider_mesh("box")
+def box_mesh(spec, **_) -> TriangleMesh:
+    import trimesh
+
+    # Unshared corners so that each face keeps its flat normal.
+    box = trimesh.creation.box(extents=spec.size)
+    v = box.vertices[box.faces].reshape(-1, 3)
+    return _mesh(v, np.repeat(box.face_normals, 3, axis=0), np.arange(len(v)).reshape(-1, 3))
+
+
+@register_collider_mesh("capsule")
+def capsule_mesh(spec, **_) -> TriangleMesh:
+    import trimesh
+
+    mesh = trimesh.creation.capsule(height=spec.length, radius=spec.radius, count=[ROUND_SEGMENTS] * 2)
+    return _from_trimesh(mesh.apply_transform(_Z_TO_Y))
+
+
+@register_collider_mesh("cylinder")
+def cylinder_mesh(spec, **_) -> TriangleMesh:
+    import trimesh
+
+    # Side and caps as separate vertices: smooth around, flat on the caps.
+    mesh = trimesh.creation.cylinder(radius=spec.radius, height=spec.height, sections=ROUND_SEGMENTS)
+    mesh.apply_transform(_Z_TO_Y)
+    v = mesh.vertices[mesh.faces].reshape(-1, 3)
+    face_n = np.repeat(mesh.face_normals, 3, axis=0)
+    radial = v * np.array([1.0, 0.0, 1.0])
+    radial /= np.maximum(np.linalg.norm(radial, axis=1, keepdims=True), 1e-12)
+    normals = np.where(np.abs(face_n[:, 1:2]) > 0.5, face_n, radial)
+    return _mesh(v, normals, np.arange(len(v)).reshape(-1, 3))
+
+
+@register_collider_mesh("mesh")
+def file_mesh(spec, **_) -> TriangleMesh:
+    import trimesh
+
+    from clothsim.mesh_collider import load_collider_mesh
+
+    vertices, faces = load_collider_mesh(spec.mesh)
+    mesh = trimesh.Trimesh(vertices * spec.scale, faces, process=False)
+    # Smooth across gentle bends, sharp at creases: vertices are split where faces meet at more
+    # than MESH_CREASE_ANGLE.
+    return _from_trimesh(trimesh.graph.smooth_shade(mesh, angle=MESH_CREASE_ANGLE))
 
 
 @register_collider_mesh("plane")
 def plane_mesh(spec, *, centre, extent) -> TriangleMesh:
-    """A square of half-size `extent` [m] on the plane, centred where `centre` projects onto it."""
+    """A square of half-size `extent` [m] on the plane (through the frame's origin, normal
+    `spec.normal`), centred where `centre` projects onto it."""
     n = np.asarray(spec.normal, np.float64)
     n /= np.linalg.norm(n)
-    p0 = np.asarray(spec.point, np.float64)
     c = np.asarray(centre, np.float64)
-    c = c - ((c - p0) @ n) * n
-    a = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
-    a /= np.linalg.norm(a)
-    b = np.cross(n, a)
+    c = c - (c @ n) * n
+    a, b = plane_axes(n)
     corners = [c + extent * (sa * a + sb * b) for sa, sb in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
-    faces = np.array([[0, 1, 2], [0, 2, 3]])
-    if np.cross(corners[1] - corners[0], corners[2] - corners[0]) @ n < 0:
-        faces = faces[:, ::-1]
-    return _mesh(corners, np.tile(n, (4, 1)), faces)
+    return _mesh(corners, np.tile(n, (4, 1)), [[0, 1, 2], [0, 2, 3]])
 
 
-def collider_bounds(spec) -> tuple[np.ndarray, np.ndarray] | None:
-    """Box (lower, upper) [m] around a bounded collider of a known shape; None for planes and for
-    shapes whose extent is not known here."""
-    if spec.shape == "sphere":
-        c, r = np.asarray(spec.center, np.float64), spec.radius
-        return c - r, c + r
-    return None
+def plane_axes(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit vectors (a, b) spanning the plane of this unit normal, with a x b = normal."""
+    a = np.cross(normal, [1.0, 0.0, 0.0] if abs(normal[0]) < 0.9 else [0.0, 1.0, 0.0])
+    a /= np.linalg.norm(a)
+    return a, np.cross(normal, a)
 
 
-def collider_mesh(spec, *, centre, extent: float) -> TriangleMesh:
-    """The mesh of one collider spec; see the module docstring for how each shape gets one.
+# ---- the scene ------------------------------------------------------------------------------
+
+
+def _pose_matrix(position: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, :3], m[:3, 3] = rotation, position
+    return m
+
+
+@dataclass(frozen=True)
+class ColliderGeometry:
+    """One collider: its mesh in its own frame and its motion.
+
+    Attributes:
+        name: "collider_K_SHAPE" (K from 1, in scene order), for exported objects.
+        spec: the scene's collider spec.
+        mesh: the mesh in the collider's frame.
+        motion: the rigid motion (`clothsim.keyframes.RigidMotion`): `pose(t)`.
+    """
+
+    name: str
+    spec: object
+    mesh: TriangleMesh
+    motion: object
+
+    @property
+    def is_plane(self) -> bool:
+        return self.spec.shape == "plane"
+
+    @property
+    def is_static(self) -> bool:
+        return bool(self.motion.is_static)
+
+    def matrix(self, time: float) -> np.ndarray:
+        """Rigid transform from the collider's frame to world at `time` [s], (4, 4) float64."""
+        return _pose_matrix(*self.motion.pose(float(time)))
+
+    def world_mesh(self, time: float) -> TriangleMesh:
+        """The mesh placed at its pose at `time` [s]."""
+        return self.mesh.transformed(self.matrix(time))
+
+
+@dataclass(frozen=True)
+class SceneGeometry:
+    """The colliders of a scene, and what the default camera frames.
+
+    Attributes:
+        colliders: one ColliderGeometry per collider, in scene order.
+        points: what the default camera frames [m], (N, 3): the cloth's framing positions, the
+            bounded colliders' vertices along their paths, and the footprint of both on every
+            plane (where the cloth lands and the shadows fall).
+        lower, upper: corners [m] of the box around `points`.
+    """
+
+    colliders: tuple[ColliderGeometry, ...]
+    points: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+
+    @property
+    def centre(self) -> np.ndarray:
+        return (self.lower + self.upper) / 2
+
+    @property
+    def radius(self) -> float:
+        """Half the box's diagonal [m] (at least 1 mm)."""
+        return max(float(np.linalg.norm(self.upper - self.lower)) / 2, 1e-3)
+
+    @property
+    def is_static(self) -> bool:
+        return all(c.is_static for c in self.colliders)
+
+
+def scene_geometry(scene, cloth_positions: np.ndarray) -> SceneGeometry:
+    """Mesh every collider of `scene` and find the framed box.
 
     Args:
-        spec: a collider spec (SphereSpec, PlaneSpec, ...).
-        centre: centre of the region the camera shows [m], (3,).
-        extent: half-size of that region [m].
+        scene: a clothsim.Scene.
+        cloth_positions: cloth vertices [m] to frame, (V, 3) or (frames, V, 3).
+
+    Raises:
+        clothsim.render.RenderError: a collider shape has no mesh builder, or its mesh cannot
+            be built (e.g. its OBJ file is gone).
     """
-    builder = COLLIDER_MESHES.get(spec.shape)
-    if builder is not None:
-        return builder(spec, centre=centre, extent=extent)
-    return sdf_mesh(spec, centre=centre, extent=extent)
-
-
-# ---- shapes without a builder: surface nets on the signed distance ----------------------------
-
-
-def _sdf_function(spec) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]:
-    from clothsim.colliders import build_colliders, collider_signed_distance
-
-    colliders = build_colliders([spec])
-    kind = int(colliders.collider_kind[0])
-    params = np.ascontiguousarray(colliders.collider_params[0])
-
-    @njit  # not cached: numba's cache would not notice changes to the inlined collider function
-    def evaluate(points, distance, normal):
-        for i in range(points.shape[0]):
-            d, n0, n1, n2 = collider_signed_distance(kind, params, points[i, 0], points[i, 1], points[i, 2])
-            distance[i] = d
-            normal[i, 0], normal[i, 1], normal[i, 2] = n0, n1, n2
-
-    def sdf(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        points = np.ascontiguousarray(points, np.float64)
-        distance, normal = np.empty(len(points)), np.empty((len(points), 3))
-        evaluate(points, distance, normal)
-        return distance, normal
-
-    return sdf
-
-
-_CUBE_EDGES = np.array(
-    [[0, 1], [2, 3], [4, 5], [6, 7], [0, 2], [1, 3], [4, 6], [5, 7], [0, 4], [1, 5], [2, 6], [3, 7]]
-)
-"""The 12 edges of a cell as pairs of its corners; corner c sits at offset (c & 1, c >> 1 & 1, c >> 2 & 1)."""
-
-
-def sdf_mesh(spec, *, centre, extent: float, cells: int = SDF_MESH_CELLS) -> TriangleMesh:
-    """Mesh the zero level set of a collider's signed distance inside the cube centre +- extent.
-
-    Naive surface nets (Gibson 1998, "Constrained elastic surface nets"): one vertex per cell that
-    the surface crosses, at the mean of the crossings on the cell's edges, then moved onto the
-    surface along the signed distance's normal; one quad per crossed grid edge joining the four
-    cells around it.
-    """
-    from clothsim.render import RenderError
+    from clothsim.colliders import build_colliders
+    from clothsim.render.renderer import RenderError
 
     try:
-        sdf = _sdf_function(spec)
-    except Exception as exc:
+        motions = build_colliders(scene.colliders).motions
+    except (ValueError, OSError) as exc:
+        raise RenderError(f"cannot place the colliders: {exc}") from None
+    duration = scene.simulation.duration
+    times = np.linspace(0.0, duration, BOUNDS_TIME_SAMPLES)
+    points = [np.asarray(cloth_positions, np.float64).reshape(-1, 3)]
+    built: dict[int, TriangleMesh] = {}
+    for k, (spec, motion) in enumerate(zip(scene.colliders, motions, strict=True)):
+        if spec.shape == "plane":
+            continue
+        built[k] = _build(spec, centre=np.zeros(3), extent=1.0)
+        local = built[k].vertices.astype(np.float64)
+        for t in times if not motion.is_static else times[:1]:
+            position, rotation = motion.pose(float(t))
+            points.append(local @ rotation.T + position)
+    points = np.concatenate(points)
+    points = points[np.isfinite(points).all(axis=1)]
+    footprints = [points]
+    for spec, motion in zip(scene.colliders, motions, strict=True):
+        if spec.shape == "plane":
+            position, rotation = motion.pose(0.0)
+            normal = rotation @ np.asarray(spec.normal, np.float64)
+            normal /= np.linalg.norm(normal)
+            footprints.append(points - np.outer((points - position) @ normal, normal))
+    points = np.concatenate(footprints)
+    lower, upper = points.min(axis=0), points.max(axis=0)
+    centre = (lower + upper) / 2
+    extent = GROUND_EXTENT * max(float(np.linalg.norm(upper - lower)) / 2, 1e-3)
+    colliders = []
+    for k, (spec, motion) in enumerate(zip(scene.colliders, motions, strict=True)):
+        if k not in built:
+            position, rotation = motion.pose(0.0)
+            built[k] = _build(spec, centre=rotation.T @ (centre - position), extent=extent)
+        colliders.append(ColliderGeometry(f"collider_{k + 1}_{spec.shape}", spec, built[k], motion))
+    return SceneGeometry(tuple(colliders), points, lower, upper)
+
+
+def _build(spec, *, centre, extent) -> TriangleMesh:
+    from clothsim.render.renderer import RenderError
+
+    builder = COLLIDER_MESHES.get(spec.shape)
+    if builder is None:
+        known = ", ".join(f'"{s}"' for s in COLLIDER_MESHES)
         raise RenderError(
-            f"cannot draw a collider of shape {spec.shape!r}: it has no mesh builder and its signed "
-            f"distance cannot be evaluated here ({exc}); register one with "
+            f"no mesh for colliders of shape {spec.shape!r} (known: {known}); register one with "
             "clothsim.render.register_collider_mesh"
-        ) from None
-    n = cells
-    axis = np.linspace(-extent, extent, n + 1)
-    grid = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1) + np.asarray(centre, np.float64)
-    d, _ = sdf(grid.reshape(-1, 3))
-    d = d.reshape(n + 1, n + 1, n + 1)
-    corner = [(c & 1, c >> 1 & 1, c >> 2 & 1) for c in range(8)]
-
-    def at(c):  # values / positions of corner c of every cell, (n, n, n, ...)
-        i, j, k = corner[c]
-        return d[i : i + n, j : j + n, k : k + n], grid[i : i + n, j : j + n, k : k + n]
-
-    total = np.zeros((n, n, n, 3))
-    count = np.zeros((n, n, n))
-    for a, b in _CUBE_EDGES:
-        (da, pa), (db, pb) = at(a), at(b)
-        crossed = (da < 0) != (db < 0)
-        t = np.where(crossed, da / np.where(crossed, da - db, 1.0), 0.0)
-        total += np.where(crossed[..., None], pa + t[..., None] * (pb - pa), 0.0)
-        count += crossed
-    cell_index = -np.ones((n, n, n), np.int64)
-    used = count > 0
-    cell_index[used] = np.arange(int(used.sum()))
-    vertices = total[used] / count[used][:, None]
-    dist, normals = sdf(vertices)
-    vertices = vertices - dist[:, None] * normals  # onto the surface
-    dist, normals = sdf(vertices)
-
-    quads = []
-    inside = d < 0
-    for ax in range(3):
-        # grid edges along `ax` from node m to m + e_ax, away from the region's border
-        lo = [slice(1, n)] * 3
-        lo[ax] = slice(0, n)
-        hi = list(lo)
-        hi[ax] = slice(1, n + 1)
-        crossed = inside[tuple(lo)] != inside[tuple(hi)]
-        idx = np.argwhere(crossed)
-        idx[:, [a for a in range(3) if a != ax]] += 1
-        u, v = [a for a in range(3) if a != ax]
-        ring = []
-        for du, dv in ((1, 1), (0, 1), (0, 0), (1, 0)):
-            cell = idx.copy()
-            cell[:, u] -= du
-            cell[:, v] -= dv
-            ring.append(cell_index[cell[:, 0], cell[:, 1], cell[:, 2]])
-        quads.append(np.stack(ring, axis=1))
-    quads = np.concatenate(quads) if quads else np.zeros((0, 4), np.int64)
-    quads = quads[(quads >= 0).all(axis=1)]
-    faces = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
-    # Orient every triangle outwards: its normal must agree with the signed distance's gradient.
-    v0, v1, v2 = (vertices[faces[:, k]] for k in range(3))
-    facing = np.einsum("ij,ij->i", np.cross(v1 - v0, v2 - v0), normals[faces].sum(axis=1))
-    faces[facing < 0] = faces[facing < 0][:, ::-1]
-    return _mesh(vertices, normals, faces)
+        )
+    try:
+        return builder(spec, centre=centre, extent=extent)
+    except (ValueError, OSError) as exc:
+        raise RenderError(f"cannot mesh the {spec.shape} collider: {exc}") from None

@@ -11,8 +11,15 @@ from __future__ import annotations
 import numpy as np
 
 from clothsim.io.dependencies import GL_APT_PACKAGES, MissingDependencyError, require
-from clothsim.render.camera import Camera, frame_camera, look_at, orthographic, scene_bounds, up_direction
-from clothsim.render.geometry import TriangleMesh, collider_mesh, vertex_normals
+from clothsim.render.camera import Camera, frame_camera, look_at, orthographic, up_direction
+from clothsim.render.geometry import (
+    GROUND_EXTENT,
+    SceneGeometry,
+    TriangleMesh,
+    plane_axes,
+    scene_geometry,
+    vertex_normals,
+)
 from clothsim.render.shaders import SHADOW_FRAGMENT, SHADOW_VERTEX, SURFACE_FRAGMENT, SURFACE_VERTEX
 from clothsim.scene import RenderSettings, Scene
 
@@ -27,9 +34,8 @@ SHADOW_SOFTNESS = 0.012
 LIGHT_COVER = 1.3
 """The shadow map covers the framed scene's bounding sphere times this (the cloth moves)."""
 
-GROUND_EXTENT = 4.0
-"""Planes are drawn as squares of this many scene radii (half-size) around the framed scene, and
-fade into the background from half of that outwards."""
+FADE_START = 0.5
+"""Planes fade into the background from this fraction of their drawn half-size outwards."""
 
 CHECKER_CELLS = 8
 """Checker squares per scene diameter on planes."""
@@ -49,6 +55,8 @@ the Blinn-Phong highlight's strength and exponent."""
 
 CLOTH, SOLID, GROUND = 0, 1, 2
 """Surface kinds known to the fragment shader."""
+
+IDENTITY = np.eye(4)
 
 
 class RenderError(RuntimeError):
@@ -110,41 +118,30 @@ class Renderer:
     def _setup(self, scene: Scene, faces: np.ndarray, framing_positions: np.ndarray) -> None:
         ctx, s = self.ctx, self.settings
         up = up_direction(scene)
-        lower, upper = scene_bounds(scene, framing_positions)
-        self.camera: Camera = frame_camera(s, up, lower, upper)
-        centre = (lower + upper) / 2
-        radius = max(float(np.linalg.norm(upper - lower)) / 2, 1e-3)
+        self.geometry: SceneGeometry = scene_geometry(scene, framing_positions)
+        centre, radius = self.geometry.centre, self.geometry.radius
+        self.camera: Camera = frame_camera(s, up, self.geometry.points)
 
         self._surface = ctx.program(vertex_shader=SURFACE_VERTEX, fragment_shader=SURFACE_FRAGMENT)
         self._depth = ctx.program(vertex_shader=SHADOW_VERTEX, fragment_shader=SHADOW_FRAGMENT)
 
-        self.vertex_count = int(faces.max()) + 1 if len(faces) else 0
+        self.vertex_count = int(framing_positions.shape[-2])
         self._faces = faces
-        self._cloth_q = ctx.buffer(reserve=self.vertex_count * 12, dynamic=True)
-        self._cloth_n = ctx.buffer(reserve=self.vertex_count * 12, dynamic=True)
+        self._cloth_q = ctx.buffer(reserve=max(self.vertex_count, 1) * 12, dynamic=True)
+        self._cloth_n = ctx.buffer(reserve=max(self.vertex_count, 1) * 12, dynamic=True)
         self._normals = np.zeros((self.vertex_count, 3), np.float32)
         cloth_ibo = ctx.buffer(faces.astype(np.int32).tobytes())
         self._cloth = self._vertex_arrays(self._cloth_q, self._cloth_n, cloth_ibo)
-
-        # Colliders: bounded ones cast shadows; planes only receive them.
-        self._solids, self._grounds = [], []
-        for spec in scene.colliders:
-            vaos = self._upload(collider_mesh(spec, centre=centre, extent=GROUND_EXTENT * radius))
-            if spec.shape == "plane":
-                n = np.asarray(spec.normal, np.float64) / np.linalg.norm(spec.normal)
-                origin = centre - ((centre - np.asarray(spec.point)) @ n) * n
-                self._grounds.append((vaos, (origin, *_plane_axes(n))))
-            else:
-                self._solids.append((vaos, None))
+        # Colliders: bounded ones cast shadows, planes only receive them.
+        self._colliders = [(self._upload(c.mesh), c) for c in self.geometry.colliders]
 
         # The key light: an orthographic shadow camera around the scene's bounding sphere.
         light = np.asarray(s.light_direction, np.float64)
         light /= np.linalg.norm(light)
-        self._light_direction = light
         cover = LIGHT_COVER * radius
         light_up = up if abs(light @ up) < 0.99 else np.array([1.0, 0.0, 0.0])
         light_view = look_at(centre + light * 3 * cover, centre, light_up)
-        self._light_view_proj = orthographic(cover, cover, 0.01 * cover, 6 * cover) @ light_view
+        light_view_proj = orthographic(cover, cover, 0.01 * cover, 6 * cover) @ light_view
         texel = 2 * cover / SHADOW_MAP_SIZE
         self._shadow_map = ctx.depth_texture((SHADOW_MAP_SIZE, SHADOW_MAP_SIZE))
         self._shadow_map.compare_func = "<="
@@ -161,7 +158,7 @@ class Renderer:
         view_proj = self.camera.projection_matrix(self.size[0] / self.size[1]) @ self.camera.view_matrix()
         uniforms = {
             "view_proj": view_proj,
-            "light_view_proj": self._light_view_proj,
+            "light_view_proj": light_view_proj,
             "eye": self.camera.position,
             "up": up,
             "light_direction": light,
@@ -172,19 +169,21 @@ class Renderer:
             "depth_bias": 1.0 / SHADOW_MAP_SIZE,
             "checker_size": 2 * radius / CHECKER_CELLS,
             "checker_contrast": CHECKER_CONTRAST,
-            "fade_start": 0.5 * GROUND_EXTENT * radius,
+            "fade_start": FADE_START * GROUND_EXTENT * radius,
             "fade_end": GROUND_EXTENT * radius,
             **LIGHTING,
         }
         for name, value in uniforms.items():
             _set_uniform(self._surface, name, value)
-        _set_uniform(self._depth, "light_view_proj", self._light_view_proj)
+        _set_uniform(self._depth, "light_view_proj", light_view_proj)
         self._surface["shadow_map"].value = 0
 
     def _upload(self, mesh: TriangleMesh):
         ctx = self.ctx
         return self._vertex_arrays(
-            ctx.buffer(mesh.vertices.tobytes()), ctx.buffer(mesh.normals.tobytes()), ctx.buffer(mesh.faces.tobytes())
+            ctx.buffer(mesh.vertices.tobytes()),
+            ctx.buffer(mesh.normals.tobytes()),
+            ctx.buffer(mesh.faces.tobytes()),
         )
 
     def _vertex_arrays(self, q, n, ibo):
@@ -194,8 +193,9 @@ class Renderer:
         return shaded, depth
 
     # ---- drawing --------------------------------------------------------------------------
-    def render(self, positions: np.ndarray) -> np.ndarray:
-        """Draw the cloth at `positions` [m], (V, 3); return the image, (height, width, 3) uint8 sRGB."""
+    def render(self, positions: np.ndarray, time: float = 0.0) -> np.ndarray:
+        """Draw the cloth at `positions` [m], (V, 3), and the colliders at their poses at `time`
+        [s]; return the image, (height, width, 3) uint8 sRGB."""
         import moderngl
 
         q = np.ascontiguousarray(positions, np.float32)
@@ -204,32 +204,41 @@ class Renderer:
         vertex_normals(q, self._faces, self._normals)
         self._cloth_q.write(q.tobytes())
         self._cloth_n.write(self._normals.tobytes())
+        poses = [(vaos, c, c.matrix(time)) for vaos, c in self._colliders]
         ctx, s = self.ctx, self.settings
         ctx.enable_only(moderngl.DEPTH_TEST)
 
         if s.shadows:
             self._shadow_fbo.use()
             self._shadow_fbo.clear(depth=1.0)
+            _set_uniform(self._depth, "model", IDENTITY)
             self._cloth[1].render()
-            for (_, depth), _ in self._solids:
-                depth.render()
+            for (_, depth), collider, matrix in poses:
+                if not collider.is_plane:
+                    _set_uniform(self._depth, "model", matrix)
+                    depth.render()
 
         self._msaa_fbo.use()
-        self._msaa_fbo.clear(*s.background, 1.0)
+        self._msaa_fbo.clear(*s.background, 1.0)  # written as is: already sRGB
         self._shadow_map.use(location=0)
-        self._draw(self._cloth[0], CLOTH, s.cloth_front, s.cloth_back)
-        for (shaded, _), _ in self._solids:
-            self._draw(shaded, SOLID, s.collider_color)
-        for (shaded, _), (origin, u, v) in self._grounds:
-            for name, value in (("ground_origin", origin), ("ground_u", u), ("ground_v", v)):
-                _set_uniform(self._surface, name, value)
-            self._draw(shaded, GROUND, s.ground_color)
+        self._draw(self._cloth[0], IDENTITY, CLOTH, s.cloth_front, s.cloth_back)
+        for (shaded, _), collider, matrix in poses:
+            if collider.is_plane:
+                plane = collider.mesh
+                origin = plane.vertices.astype(np.float64).mean(axis=0)
+                axes = plane_axes(plane.normals[0].astype(np.float64))
+                for name, value in (("ground_origin", origin), ("ground_u", axes[0]), ("ground_v", axes[1])):
+                    _set_uniform(self._surface, name, value)
+                self._draw(shaded, matrix, GROUND, s.ground_color)
+            else:
+                self._draw(shaded, matrix, SOLID, s.collider_color)
         ctx.copy_framebuffer(self._resolve_fbo, self._msaa_fbo)
         width, height = self.size
         data = self._resolve_fbo.read(components=3, alignment=1)
         return np.frombuffer(data, np.uint8).reshape(height, width, 3)[::-1].copy()
 
-    def _draw(self, vao, surface: int, front, back=None) -> None:
+    def _draw(self, vao, model: np.ndarray, surface: int, front, back=None) -> None:
+        _set_uniform(self._surface, "model", model)
         self._surface["surface"].value = surface
         self._surface["front_color"].value = srgb_to_linear(front)
         self._surface["back_color"].value = srgb_to_linear(back or front)
@@ -247,13 +256,6 @@ class Renderer:
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-def _plane_axes(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two unit vectors that span the plane with this unit normal."""
-    a = np.cross(normal, [1.0, 0.0, 0.0] if abs(normal[0]) < 0.9 else [0.0, 1.0, 0.0])
-    a /= np.linalg.norm(a)
-    return a, np.cross(normal, a)
 
 
 def _set_uniform(program, name: str, value) -> None:

@@ -4,17 +4,18 @@ Shading is done in linear light and written as sRGB. The shaded pass lights ever
 hemisphere ambient term (sky above, ground bounce below) and one directional key light with a
 Blinn-Phong highlight; the key light is attenuated by a percentage-closer filtered shadow map
 (Reeves, Salesin and Cook 1987) whose 16 Poisson-disc taps, each a bilinear 2x2 depth comparison,
-give the shadow a soft edge. The cloth is two-sided: a back-facing fragment takes the back colour
-and the flipped normal. Planes get a box-filtered checker (anti-aliased at any distance) and fade
-into the background towards the far end of the ground.
+give the shadow a soft edge. Surfaces are lit on the side they are seen from (the normal flips on
+back faces), and the cloth's back faces take the back colour. Planes get a box-filtered checker
+(anti-aliased at any distance) and fade into the background towards the far end of the ground.
 """
 
 SHADOW_VERTEX = """
 #version 330
 uniform mat4 light_view_proj;
+uniform mat4 model;
 in vec3 in_position;
 void main() {
-    gl_Position = light_view_proj * vec4(in_position, 1.0);
+    gl_Position = light_view_proj * model * vec4(in_position, 1.0);
 }
 """
 
@@ -26,14 +27,18 @@ void main() {}
 SURFACE_VERTEX = """
 #version 330
 uniform mat4 view_proj;
+uniform mat4 model;            // rigid: its 3x3 part turns normals too
 in vec3 in_position;
 in vec3 in_normal;
 out vec3 v_position;
+out vec3 v_local;
 out vec3 v_normal;
 void main() {
-    v_position = in_position;
-    v_normal = in_normal;
-    gl_Position = view_proj * vec4(in_position, 1.0);
+    v_local = in_position;
+    vec4 world = model * vec4(in_position, 1.0);
+    v_position = world.xyz;
+    v_normal = mat3(model) * in_normal;
+    gl_Position = view_proj * world;
 }
 """
 
@@ -63,8 +68,9 @@ uniform float shadow_radius;   // filter radius in shadow-map texture coordinate
 uniform float normal_offset;   // [m] lookup moved along the normal against self-shadowing
 uniform float depth_bias;      // in shadow-map depth units
 
-uniform vec3 ground_origin;
-uniform vec3 ground_u;
+// Planes, in their own frame (the checker moves with a moving plane):
+uniform vec3 ground_origin;    // centre of the drawn square
+uniform vec3 ground_u;         // unit axes spanning the plane
 uniform vec3 ground_v;
 uniform float checker_size;    // [m]
 uniform float checker_contrast;
@@ -72,6 +78,7 @@ uniform float fade_start;      // [m] from ground_origin
 uniform float fade_end;
 
 in vec3 v_position;
+in vec3 v_local;
 in vec3 v_normal;
 out vec4 f_color;
 
@@ -110,12 +117,12 @@ float checker(vec2 p) {
 void main() {
     vec3 n = normalize(v_normal);
     vec3 base = front_color;
-    if (surface == CLOTH && !gl_FrontFacing) {
-        base = back_color;
+    if (!gl_FrontFacing) {  // lit from the side it is seen from: open meshes and the cloth's back
         n = -n;
+        base = surface == CLOTH ? back_color : front_color;
     }
     if (surface == GROUND) {
-        vec3 d = v_position - ground_origin;
+        vec3 d = v_local - ground_origin;
         vec2 uv = vec2(dot(d, ground_u), dot(d, ground_v)) / checker_size;
         base *= 1.0 - checker_contrast * checker(uv);
     }
@@ -127,7 +134,7 @@ void main() {
     vec3 ambient = mix(ground_ambient, sky_ambient, 0.5 + 0.5 * dot(n, up));
     vec3 color = base * (ambient + key_strength * diffuse * lit) + vec3(highlight * lit);
     if (surface == GROUND) {
-        float r = length(v_position - ground_origin);
+        float r = length(v_local - ground_origin);
         color = mix(color, background, smoothstep(fade_start, fade_end, r));
     }
     f_color = vec4(pow(clamp(color, 0.0, 1.0), vec3(1.0 / 2.2)), 1.0);

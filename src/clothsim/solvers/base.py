@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from clothsim.self_collision import SelfCollision
+
 __all__ = ["Solver"]
 
 
@@ -21,6 +23,8 @@ class Solver:
         self._normals = np.zeros((model.particle_count, 3), model.dtype)
         self._touched = np.zeros(model.particle_count, np.uint8)
         self._gravity = model.gravity.reshape(1, 3).astype(model.dtype)
+        # Off until the simulation turns it on (`Simulation` sets it from the scene).
+        self.self_collision = SelfCollision(model, enabled=False)
 
     def default_substeps(self, model, frame_dt: float) -> int:
         """Substeps per frame of length frame_dt [s] when the scene does not say."""

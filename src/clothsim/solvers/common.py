@@ -39,15 +39,16 @@ def integrate_velocity(qd, accel, inv_mass, normals, drag, dt, qd_out):
     """qd_out = qd + dt * accel, then air drag on the normal component: v_n *= exp(-drag dt).
 
     accel is (1, 3) (gravity only) or (V, 3) (per particle). The exponential makes the drag unconditionally stable.
-    Pinned particles (inv_mass 0) get zero velocity.
+    Pinned particles (inv_mass 0) are kinematic: they keep their velocity (zero for a fixed pin,
+    the path's for an animated one, see clothsim.pins).
     """
     keep = 1.0 - math.exp(-drag * dt)
     per_particle = accel.shape[0] == qd.shape[0] and qd.shape[0] > 1
     for i in prange(qd.shape[0]):
         if inv_mass[i] == 0.0:
-            qd_out[i, 0] = 0.0
-            qd_out[i, 1] = 0.0
-            qd_out[i, 2] = 0.0
+            qd_out[i, 0] = qd[i, 0]
+            qd_out[i, 1] = qd[i, 1]
+            qd_out[i, 2] = qd[i, 2]
             continue
         for k in range(3):
             a = accel[i, k] if per_particle else accel[0, k]
@@ -68,12 +69,10 @@ def predict_positions(q, qd, dt, q_out):
 
 @njit(cache=True, parallel=True)
 def velocities_from_positions(q_prev, q, inv_mass, dt, qd_out):
-    """qd_out = (q - q_prev) / dt for free particles (position-based velocity update)."""
+    """qd_out = (q - q_prev) / dt (position-based velocity update). A pinned particle moved only
+    by its own kinematic velocity, so this gives it back (zero for a fixed pin); inv_mass is
+    not needed."""
     inv_dt = 1.0 / dt
     for i in prange(q.shape[0]):
-        if inv_mass[i] == 0.0:
-            for k in range(3):
-                qd_out[i, k] = 0.0
-        else:
-            for k in range(3):
-                qd_out[i, k] = (q[i, k] - q_prev[i, k]) * inv_dt
+        for k in range(3):
+            qd_out[i, k] = (q[i, k] - q_prev[i, k]) * inv_dt

@@ -6,8 +6,9 @@ structural, shear and bending springs, each a linear spring with a damper along 
 integrated as v' = v + dt f / m, x' = x + dt v'. Explicit, so the substep must resolve the
 stiffest spring: `default_substeps` picks it from a bound on the highest eigenfrequency.
 
-A substep: forces -> integrate velocities -> predict positions -> detect contacts -> resolve
-contacts -> velocities of the particles that contact moved.
+A substep: forces -> integrate velocities -> predict positions -> detect contacts -> self-contact ->
+resolve contacts -> self-crossing failsafe (`clothsim.self_collision`) -> velocities of the
+particles that contact moved.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from numba import njit, prange
 
 from clothsim.constraints import EPSILON_LENGTH
 from clothsim.contact import detect_contacts, resolve_contacts
+from clothsim.self_collision import prevent_self_crossing, solve_self_contacts
 from clothsim.solvers.base import Solver
 from clothsim.solvers.common import integrate_velocity, predict_positions, vertex_normals
 
@@ -82,14 +84,11 @@ def mass_spring_substep(
     bend_stiffness,
     bend_damping,
     bend_offsets,
-    collider_kind,
-    collider_params,
-    collider_friction,
-    collider_velocity,
-    collider_angular_velocity,
+    colliders,
     contact_particle,
     contact_collider,
     contact_count,
+    self_collision,
     dt,
 ):
     """One semi-implicit Euler substep from (q, qd) to (q_out, qd_out)."""
@@ -106,8 +105,7 @@ def mass_spring_substep(
     integrate_velocity(qd, accel, inv_mass, normals, drag, dt, qd_out)
     predict_positions(q, qd_out, dt, q_out)
     detect_contacts(
-        collider_kind,
-        collider_params,
+        colliders,
         q,
         q_out,
         thickness,
@@ -116,22 +114,20 @@ def mass_spring_substep(
         contact_count,
     )
     touched[:] = 0
+    lists_ok = solve_self_contacts(q, q_out, inv_mass, touched, self_collision)
     resolve_contacts(
-        collider_kind,
-        collider_params,
-        collider_friction,
-        collider_velocity,
-        collider_angular_velocity,
+        colliders,
         q,
         q_out,
         inv_mass,
         thickness,
-        dt,
         contact_particle,
         contact_collider,
         contact_count,
         touched,
     )
+    if lists_ok:
+        prevent_self_crossing(q, q_out, inv_mass, touched, self_collision)
     # The contact response is an impulse: the velocity of a moved particle is its displacement / dt.
     for i in range(q.shape[0]):
         if touched[i]:
@@ -177,7 +173,6 @@ class MassSpringSolver(Solver):
         return max(1, math.ceil(frame_dt / dt - 1e-9)) if math.isfinite(dt) else 1
 
     def step(self, model, state_in, state_out, contacts, dt: float) -> None:
-        c = contacts.colliders
         mass_spring_substep(
             state_in.particle_q,
             state_in.particle_qd,
@@ -202,13 +197,12 @@ class MassSpringSolver(Solver):
             model.bend_spring_stiffness,
             model.bend_spring_damping,
             model.bend_spring_color_offsets,
-            c.collider_kind,
-            c.collider_params,
-            c.collider_friction,
-            c.collider_velocity,
-            c.collider_angular_velocity,
+            contacts.colliders.arrays,
             contacts.contact_particle,
             contacts.contact_collider,
             contacts.contact_count,
+            self.self_collision.arrays,
             dt,
         )
+        if self.self_collision.needs_retry():  # the pair buffers were grown: run the substep again
+            self.step(model, state_in, state_out, contacts, dt)

@@ -5,9 +5,10 @@ dynamics"; Macklin, Storey, Lu, Terdiman, Chentanez, Jeschke & Mueller 2019, "Sm
 physics simulation": many substeps of one constraint iteration each, which converges faster than
 many iterations of one step and makes the stiffness independent of the iteration count.
 
-A substep: predict -> detect contacts -> solve stretch -> solve bending -> resolve contacts ->
-update velocities. Constraints are solved Gauss-Seidel, one colour at a time, each colour in
-parallel (no two constraints of a colour share a particle), so the result is deterministic.
+A substep: predict -> detect contacts -> solve stretch -> solve bending -> self-contact ->
+resolve contacts -> self-crossing failsafe -> update velocities (`clothsim.self_collision`).
+Constraints are solved Gauss-Seidel, one colour at a time, each colour in parallel (no two
+constraints of a colour share a particle), so the result is deterministic.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from clothsim.constraints import (
     xpbd_delta_lambda,
 )
 from clothsim.contact import detect_contacts, resolve_contacts
+from clothsim.self_collision import prevent_self_crossing, solve_self_contacts
 from clothsim.solvers.base import Solver
 from clothsim.solvers.common import (
     integrate_velocity,
@@ -131,14 +133,11 @@ def xpbd_substep(
     bend_rest,
     bend_stiffness,
     bend_offsets,
-    collider_kind,
-    collider_params,
-    collider_friction,
-    collider_velocity,
-    collider_angular_velocity,
+    colliders,
     contact_particle,
     contact_collider,
     contact_count,
+    self_collision,
     dt,
 ):
     """One XPBD substep from (q, qd) to (q_out, qd_out)."""
@@ -147,8 +146,7 @@ def xpbd_substep(
     integrate_velocity(qd, gravity, inv_mass, normals, drag, dt, qd_out)
     predict_positions(q, qd_out, dt, q_out)
     detect_contacts(
-        collider_kind,
-        collider_params,
+        colliders,
         q,
         q_out,
         thickness,
@@ -170,22 +168,20 @@ def xpbd_substep(
     solve_bending_constraints(
         q_out, q, inv_mass, bend_indices, bend_rest, bend_stiffness, damping_time, bend_offsets, dt
     )
+    lists_ok = solve_self_contacts(q, q_out, inv_mass, touched, self_collision)
     resolve_contacts(
-        collider_kind,
-        collider_params,
-        collider_friction,
-        collider_velocity,
-        collider_angular_velocity,
+        colliders,
         q,
         q_out,
         inv_mass,
         thickness,
-        dt,
         contact_particle,
         contact_collider,
         contact_count,
         touched,
     )
+    if lists_ok:
+        prevent_self_crossing(q, q_out, inv_mass, touched, self_collision)
     velocities_from_positions(q, q_out, inv_mass, dt, qd_out)
 
 
@@ -198,7 +194,6 @@ class XPBDSolver(Solver):
         return max(1, math.ceil(XPBD_SUBSTEP_RATE * frame_dt - 1e-9))
 
     def step(self, model, state_in, state_out, contacts, dt: float) -> None:
-        c = contacts.colliders
         xpbd_substep(
             state_in.particle_q,
             state_in.particle_qd,
@@ -220,13 +215,12 @@ class XPBDSolver(Solver):
             model.bend_rest_angle,
             model.bend_stiffness,
             model.bend_color_offsets,
-            c.collider_kind,
-            c.collider_params,
-            c.collider_friction,
-            c.collider_velocity,
-            c.collider_angular_velocity,
+            contacts.colliders.arrays,
             contacts.contact_particle,
             contacts.contact_collider,
             contacts.contact_count,
+            self.self_collision.arrays,
             dt,
         )
+        if self.self_collision.needs_retry():  # the pair buffers were grown: run the substep again
+            self.step(model, state_in, state_out, contacts, dt)

@@ -1,0 +1,1174 @@
+"""Self-collision of a cloth: vertex-triangle and edge-edge contact within the cloth's thickness.
+
+A substep calls two stages, both compiled, serial and deterministic:
+
+1. `solve_self_contacts`, after the solver's constraint (or force) stage and before collider
+   contacts: every vertex-triangle and edge-edge pair closer than `thickness` is pushed apart to
+   `thickness` along the contact normal (a position-based inequality constraint, Gauss-Seidel over
+   the pairs; Mueller, Heidelberger, Hennix & Ratcliff 2007, "Position based dynamics", section 4.4,
+   and Bridson, Fedkiw & Anderson 2002, "Robust treatment of collisions, contact and friction for
+   cloth animation", section 7.1, for the pair types), with Coulomb friction in position form
+   (the same law as collider contact in `clothsim.contact`: the relative tangential displacement
+   of the substep is removed while it is below mu times the normal correction). Which side a vertex
+   belongs on is taken from the substep's start positions, which are free of intersections, so a
+   vertex that has crossed a triangle during the substep is pushed back, not through.
+2. `prevent_self_crossing`, after collider contacts (the last change to positions in a substep):
+   continuous collision detection of every vertex-triangle and edge-edge pair along the straight
+   path from the start to the end positions of the substep, by additive CCD (Li, Kaufman & Jiang
+   2021, "Codimensional incremental potential contact", section 5: step forward in time by the
+   current distance over a bound on the relative speed, so no contact closer than a gap is missed,
+   whatever the motion, with no polynomial roots and no degenerate cases). The vertices of a pair
+   that would come closer than the gap stop short on their paths, before the time up to which
+   the pair is certainly apart (a failsafe in the spirit of Bridson's impact zones, but without
+   rigid motion: a vertex only ever shortens its own straight step, so the start state, which is
+   intersection-free, bounds what can happen); the pairs of every vertex so stopped are tested
+   again until none is left, and after `FAILSAFE_MAX_PASSES` passes every free vertex stays at its
+   start. Pinned (kinematic) vertices are never moved.
+
+Broad phase (Ten Minute Physics, "Spatial hashing", with boxes instead of points): the boxes of all
+vertices, edges and triangles, padded by half the thickness plus a per-vertex half-skin, are
+counting-sorted into a hashed grid; within each bucket, vertex-triangle and edge-edge pairs whose
+boxes overlap are tested, each pair in the one bucket that holds the lower corner of the boxes'
+overlap, and pairs closer than thickness plus both half-skins are listed. The cost is linear in
+the number of primitives. The lists are reused over substeps while no vertex has moved more than
+its half-skin relative to the cloth's mean motion since they were built (a pair's distance is
+invariant under a common translation and changes by at most the two sides' relative
+displacements, so every pair that can come within `thickness` is listed); the half-skin of a
+vertex grows with its motion, so fast motion rebuilds the lists with a longer reach instead of
+being capped. Pair lists live in preallocated buffers; when a
+rebuild needs more room the stage sets a flag, and `SelfCollision.needs_retry` grows the buffers so
+that the solver repeats the substep from the same input (a substep is a pure function of its input
+state).
+
+Pairs that are closer than `thickness` in the cloth's rest shape (neighbours on a fine mesh) get no
+proximity response, which would fight the cloth's own elasticity; they still get continuous
+detection.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+from numba import njit
+
+__all__ = [
+    "SelfCollision",
+    "SelfCollisionArrays",
+    "solve_self_contacts",
+    "prevent_self_crossing",
+    "point_triangle_closest",
+    "segment_segment_closest",
+    "cloth_edges",
+    "SELF_CONTACT_ITERATIONS",
+    "SKIN_MIN_FACTOR",
+    "SKIN_GROWTH",
+    "CCD_GAP_FACTOR",
+    "CCD_SEPARATION",
+    "CCD_MAX_ITERATIONS",
+    "FAILSAFE_MAX_PASSES",
+]
+
+SELF_CONTACT_ITERATIONS = 2
+"""Gauss-Seidel passes over the self-contact pairs per substep."""
+
+SKIN_MIN_FACTOR = 1.0
+"""Smallest skin (twice the half-skin) of a vertex, in multiples of the thickness."""
+
+SKIN_GROWTH = 4.0
+"""A vertex's half-skin, in multiples of its displacement (relative to the cloth's mean motion)
+from the middle of the substep in which the lists are built: they stay valid for about
+(SKIN_GROWTH - 1) / 2 more substeps of the same motion."""
+
+CCD_GAP_FACTOR = 0.1
+"""Continuous detection reports a pair that comes closer than this times the thickness ..."""
+
+CCD_SEPARATION = 0.1
+"""... or closer than this fraction of its distance at the start of the substep, whichever is
+smaller (so pairs already closer than the gap may not close in further either)."""
+
+CCD_MAX_ITERATIONS = 64
+"""Additive CCD steps per pair; a pair not decided within them counts as colliding (conservative)."""
+
+FAILSAFE_MAX_PASSES = 32
+"""Passes of the failsafe before every free vertex goes back to its start position."""
+
+CCD_BACKOFF = 0.8
+"""A pair that would come too close stops at this fraction of the time up to which it is safe."""
+
+FAILSAFE_MIN_STEP = 1e-3
+"""A vertex whose step the failsafe shortens below this fraction stays at its start position."""
+
+_PARALLEL_EPS = 1e-12
+"""Relative size of |a x b|^2 / (|a|^2 |b|^2) below which two edges count as parallel."""
+
+_CELL_FACTOR = 1.0
+"""Grid cell size in units of (mean edge length + twice the median vertex padding)."""
+
+_UNKNOWN = 2
+"""`*_rest_close` value of a pair whose rest distance has not been needed yet."""
+
+_TINY = 1e-30
+"""Squared lengths [m^2] below this count as zero (guards every division by a length)."""
+
+# Indices into SelfCollisionArrays.counts.
+_VT_COUNT, _EE_COUNT, _ENTRIES, _OVERFLOW, _REBUILDS, _REVERTED, _FAILSAFE, _ALL_REVERTED, _CONTACTS = range(
+    9
+)
+_COUNTS_SIZE = 9
+# Indices into SelfCollisionArrays.state.
+_FORCE_REBUILD = 0
+
+
+class SelfCollisionArrays(NamedTuple):
+    """Everything the self-collision kernels read and write, passed to them as one argument.
+
+    Attributes:
+        enabled: 1 to handle self-collision, 0 to skip both stages, shape (1,), int64.
+        thickness: collision thickness [m], shape (1,), float64.
+        friction: cloth-on-cloth Coulomb coefficient, shape (1,), float64.
+        state: a force-rebuild flag, shape (1,), float64.
+        counts: listed vertex-triangle and edge-edge pairs, grid entries, overflow flag and
+            statistics (rebuilds, vertices the failsafe stopped short, failsafe events, all
+            reverted, contact corrections), shape (9,), int64.
+        tri_indices: triangles, shape (T, 3), int32.
+        edge_indices: unique edges, shape (E, 2), int32.
+        rest_q: rest positions [m], shape (V, 3), float64.
+        build_q: positions [m] at which the lists were built, shape (V, 3), float64.
+        deviation: displacement [m] of each vertex from build_q relative to the mean, (V,), float64.
+        skin: half-skin [m] of each vertex: the lists stay valid while deviation <= skin, (V,).
+        vt_pairs: (vertex, triangle) candidates, shape (capacity, 2), int32.
+        vt_distance: their distance [m] at build_q, shape (capacity,), float64.
+        vt_rest_close: 1 where the pair is closer than thickness at rest, 0 where not, 2 until it
+            is first needed, shape (capacity,), uint8.
+        ee_pairs, ee_distance, ee_rest_close: the same for (edge, edge) candidates.
+        active: indices of the pairs in reach this substep (vertex-triangle first), (2 capacity,), int64.
+        active_ref: reference normal of each active pair from the start positions, (2 capacity, 3).
+        active_lambda: accumulated normal correction of each active pair [m], (2 capacity,).
+        item_lo, item_hi: padded boxes [m] of vertices, edges and triangles (in that order),
+            shape (V + E + T, 3), float64; item_pad: their padding [m], (V + E + T,).
+        item_center, item_radius: bounding spheres [m] of the items, (V + E + T, 3) and (V + E + T,).
+        cell_start: hashed grid, bucket h holds cell_entries[cell_start[h]:cell_start[h + 1]],
+            shape (table + 1,), int64.
+        cell_entries: rows (item, cell key, corner mask) of the buckets, shape (entry capacity, 3),
+            int64; grouped_entries: a bucket's (item, cell key) sorted by group, (entry capacity, 2),
+            and grouped_boxes their boxes (lo, hi), (entry capacity, 6), float64.
+        item_cell: the lowest cell (x, y, z) of each item's box, shape (V + E + T, 3), int64.
+        failsafe_pass: pass in which the failsafe last shortened each vertex's step (0 = not),
+            shape (V,), int32.
+        failsafe_step: fraction of its step each vertex keeps, shape (V,), float64.
+        failsafe_end: the end positions before the failsafe [m], shape (V, 3), float64.
+    """
+
+    enabled: np.ndarray
+    thickness: np.ndarray
+    friction: np.ndarray
+    state: np.ndarray
+    counts: np.ndarray
+    tri_indices: np.ndarray
+    edge_indices: np.ndarray
+    rest_q: np.ndarray
+    build_q: np.ndarray
+    deviation: np.ndarray
+    skin: np.ndarray
+    vt_pairs: np.ndarray
+    vt_distance: np.ndarray
+    vt_rest_close: np.ndarray
+    ee_pairs: np.ndarray
+    ee_distance: np.ndarray
+    ee_rest_close: np.ndarray
+    active: np.ndarray
+    active_ref: np.ndarray
+    active_lambda: np.ndarray
+    item_lo: np.ndarray
+    item_hi: np.ndarray
+    item_pad: np.ndarray
+    item_center: np.ndarray
+    item_radius: np.ndarray
+    cell_start: np.ndarray
+    cell_entries: np.ndarray
+    grouped_entries: np.ndarray
+    grouped_boxes: np.ndarray
+    item_cell: np.ndarray
+    failsafe_pass: np.ndarray
+    failsafe_step: np.ndarray
+    failsafe_end: np.ndarray
+
+
+# --------------------------------------------------------------------------------------------
+# Geometry (pure functions on 3-tuples).
+
+
+@njit(cache=True, inline="always")
+def _sub(a, b):
+    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
+
+
+@njit(cache=True, inline="always")
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+@njit(cache=True, inline="always")
+def _cross(a, b):
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+@njit(cache=True, inline="always")
+def _row(q, i):
+    return (float(q[i, 0]), float(q[i, 1]), float(q[i, 2]))
+
+
+@njit(cache=True, inline="always")
+def _lerp(q0, q1, i, t):
+    return (
+        q0[i, 0] + t * (q1[i, 0] - q0[i, 0]),
+        q0[i, 1] + t * (q1[i, 1] - q0[i, 1]),
+        q0[i, 2] + t * (q1[i, 2] - q0[i, 2]),
+    )
+
+
+@njit(cache=True, inline="always")
+def point_triangle_closest(p, a, b, c):
+    """Closest point of triangle abc to p (3-tuples [m]) as barycentric weights.
+
+    Ericson 2004, "Real-time collision detection", 5.1.5 (Voronoi regions of the triangle).
+    Returns (squared distance [m^2], wa, wb, wc); a degenerate triangle falls back to its vertices.
+    """
+    ab, ac, ap = _sub(b, a), _sub(c, a), _sub(p, a)
+    d1, d2 = _dot(ab, ap), _dot(ac, ap)
+    wa, wb, wc = 1.0, 0.0, 0.0
+    if d1 <= 0.0 and d2 <= 0.0:
+        pass
+    else:
+        bp = _sub(p, b)
+        d3, d4 = _dot(ab, bp), _dot(ac, bp)
+        cp = _sub(p, c)
+        d5, d6 = _dot(ab, cp), _dot(ac, cp)
+        vc = d1 * d4 - d3 * d2
+        vb = d5 * d2 - d1 * d6
+        va = d3 * d6 - d5 * d4
+        if d3 >= 0.0 and d4 <= d3:
+            wa, wb = 0.0, 1.0
+        elif d6 >= 0.0 and d5 <= d6:
+            wa, wc = 0.0, 1.0
+        elif vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+            v = d1 / (d1 - d3)
+            wa, wb = 1.0 - v, v
+        elif vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+            w = d2 / (d2 - d6)
+            wa, wc = 1.0 - w, w
+        elif va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
+            w = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+            wa, wb, wc = 0.0, 1.0 - w, w
+        else:
+            denom = va + vb + vc
+            if denom > _TINY:
+                wb, wc = vb / denom, vc / denom
+                wa = 1.0 - wb - wc
+            else:  # zero area: the nearest vertex
+                da, db, dc = _dot(ap, ap), _dot(bp, bp), _dot(cp, cp)
+                if db < da and db <= dc:
+                    wa, wb = 0.0, 1.0
+                elif dc < da:
+                    wa, wc = 0.0, 1.0
+    x = (
+        wa * a[0] + wb * b[0] + wc * c[0] - p[0],
+        wa * a[1] + wb * b[1] + wc * c[1] - p[1],
+        wa * a[2] + wb * b[2] + wc * c[2] - p[2],
+    )
+    return _dot(x, x), wa, wb, wc
+
+
+@njit(cache=True, inline="always")
+def segment_segment_closest(p1, q1, p2, q2):
+    """Closest points of segments p1-q1 and p2-q2 (3-tuples [m]).
+
+    Ericson 2004, 5.1.9, with parallel segments handled by clamping. Returns (squared distance
+    [m^2], s, t): the points are p1 + s (q1 - p1) and p2 + t (q2 - p2).
+    """
+    d1, d2, r = _sub(q1, p1), _sub(q2, p2), _sub(p1, p2)
+    a, e, f = _dot(d1, d1), _dot(d2, d2), _dot(d2, r)
+    if a <= _TINY and e <= _TINY:
+        s, t = 0.0, 0.0
+    elif a <= _TINY:
+        s, t = 0.0, min(max(f / e, 0.0), 1.0)
+    else:
+        c = _dot(d1, r)
+        if e <= _TINY:
+            s, t = min(max(-c / a, 0.0), 1.0), 0.0
+        else:
+            b = _dot(d1, d2)
+            denom = a * e - b * b
+            s = min(max((b * f - c * e) / denom, 0.0), 1.0) if denom > _PARALLEL_EPS * a * e else 0.0
+            t = (b * s + f) / e
+            if t < 0.0:
+                t, s = 0.0, min(max(-c / a, 0.0), 1.0)
+            elif t > 1.0:
+                t, s = 1.0, min(max((b - c) / a, 0.0), 1.0)
+    x = (
+        p1[0] + s * d1[0] - p2[0] - t * d2[0],
+        p1[1] + s * d1[1] - p2[1] - t * d2[1],
+        p1[2] + s * d1[2] - p2[2] - t * d2[2],
+    )
+    return _dot(x, x), s, t
+
+
+@njit(cache=True, inline="always")
+def _vt_distance(q, v, a, b, c):
+    d2, _, _, _ = point_triangle_closest(_row(q, v), _row(q, a), _row(q, b), _row(q, c))
+    return math.sqrt(d2)
+
+
+@njit(cache=True, inline="always")
+def _ee_distance(q, a0, a1, b0, b1):
+    d2, _, _ = segment_segment_closest(_row(q, a0), _row(q, a1), _row(q, b0), _row(q, b1))
+    return math.sqrt(d2)
+
+
+# --------------------------------------------------------------------------------------------
+# Broad phase: hashed grid, pair lists.
+
+
+_M21 = np.uint64(0x1FFFFF)
+_FMIX1 = np.uint64(0xFF51AFD7ED558CCD)
+_FMIX2 = np.uint64(0xC4CEB9FE1A85EC53)
+_S21, _S33, _S42 = np.uint64(21), np.uint64(33), np.uint64(42)
+
+
+@njit(cache=True, inline="always")
+def _cell_key(ix, iy, iz):
+    """The cell's 21-bit coordinates packed into 64 bits (unique for cells within 2^20 of 0)."""
+    return np.int64(
+        ((np.uint64(ix) & _M21) << _S42) | ((np.uint64(iy) & _M21) << _S21) | (np.uint64(iz) & _M21)
+    )
+
+
+@njit(cache=True, inline="always")
+def _hash(ix, iy, iz, mask):
+    """Hash of an integer cell, masked to the table size: the packed cell key mixed by
+    MurmurHash3's finaliser (fmix64), so neighbouring cells spread over the whole table (a power
+    of two)."""
+    x = np.uint64(_cell_key(ix, iy, iz))
+    x ^= x >> _S33
+    x *= _FMIX1
+    x ^= x >> _S33
+    x *= _FMIX2
+    x ^= x >> _S33
+    return np.int64(x & np.uint64(mask))
+
+
+@njit(cache=True)
+def _item_boxes(sc, qb):
+    """Boxes of every vertex, edge and triangle at qb, padded by half the thickness plus the item's
+    half-skin (the largest of its vertices'): two items' boxes overlap whenever the items are
+    closer than thickness + their half-skins. Items are numbered vertices, edges, triangles."""
+    half = 0.5 * sc.thickness[0]
+    skin = sc.skin
+    lo, hi, pad = sc.item_lo, sc.item_hi, sc.item_pad
+    center, radius = sc.item_center, sc.item_radius
+    edges, tris = sc.edge_indices, sc.tri_indices
+    v_count, e_count = qb.shape[0], edges.shape[0]
+    for i in range(v_count):
+        pad[i] = half + skin[i]
+        radius[i] = 0.0
+        for d in range(3):
+            lo[i, d] = qb[i, d] - pad[i]
+            hi[i, d] = qb[i, d] + pad[i]
+            center[i, d] = qb[i, d]
+    for e in range(e_count):
+        a, b = edges[e, 0], edges[e, 1]
+        k = v_count + e
+        pad[k] = half + max(skin[a], skin[b])
+        for d in range(3):
+            lo[k, d] = min(qb[a, d], qb[b, d]) - pad[k]
+            hi[k, d] = max(qb[a, d], qb[b, d]) + pad[k]
+            center[k, d] = 0.5 * (qb[a, d] + qb[b, d])
+        radius[k] = 0.5 * math.sqrt(_dot(_sub(_row(qb, a), _row(qb, b)), _sub(_row(qb, a), _row(qb, b))))
+    for t in range(tris.shape[0]):
+        a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
+        k = v_count + e_count + t
+        pad[k] = half + max(skin[a], skin[b], skin[c])
+        for d in range(3):
+            lo[k, d] = min(qb[a, d], qb[b, d], qb[c, d]) - pad[k]
+            hi[k, d] = max(qb[a, d], qb[b, d], qb[c, d]) + pad[k]
+            center[k, d] = (qb[a, d] + qb[b, d] + qb[c, d]) / 3.0
+        m = _row(center, k)
+        radius[k] = math.sqrt(
+            max(
+                _dot(_sub(_row(qb, a), m), _sub(_row(qb, a), m)),
+                _dot(_sub(_row(qb, b), m), _sub(_row(qb, b), m)),
+                _dot(_sub(_row(qb, c), m), _sub(_row(qb, c), m)),
+            )
+        )
+
+
+@njit(cache=True)
+def _grid_pass(sc, inv_cell, fill) -> int:
+    """Insert every item into the buckets of the cells its box overlaps (one entry per cell: two
+    cells of an item may share a bucket, and the entries keep them apart by their cell keys).
+    fill = False counts (into cell_start) and stores each item's lowest cell (item_cell);
+    fill = True writes cell_entries rows (item, cell key, corner mask) by decrement. The corner
+    mask has bit d set where the cell is the item's lowest along axis d: a pair of items is
+    reported in a cell exactly when the OR of their masks there is 7. Returns the entry count."""
+    lo, hi, first = sc.item_lo, sc.item_hi, sc.item_cell
+    cell_start, ent = sc.cell_start, sc.cell_entries
+    mask = cell_start.shape[0] - 2
+    total = 0
+    for k in range(lo.shape[0]):
+        x0, y0, z0 = (
+            math.floor(lo[k, 0] * inv_cell),
+            math.floor(lo[k, 1] * inv_cell),
+            math.floor(lo[k, 2] * inv_cell),
+        )
+        first[k, 0], first[k, 1], first[k, 2] = x0, y0, z0
+        for ix in range(x0, math.floor(hi[k, 0] * inv_cell) + 1):
+            for iy in range(y0, math.floor(hi[k, 1] * inv_cell) + 1):
+                for iz in range(z0, math.floor(hi[k, 2] * inv_cell) + 1):
+                    h = _hash(ix, iy, iz, mask)
+                    total += 1
+                    if fill:
+                        cell_start[h] -= 1
+                        row = cell_start[h]
+                        ent[row, 0] = k
+                        ent[row, 1] = _cell_key(ix, iy, iz)
+                        ent[row, 2] = (ix == x0) | ((iy == y0) << 1) | ((iz == z0) << 2)
+                    else:
+                        cell_start[h] += 1
+    return total
+
+
+_GROUPS = 24
+"""Groups of a bucket's entries: corner mask (8) times item type (vertex, edge, triangle)."""
+
+
+@njit(cache=True, inline="always")
+def _group(item, corner_mask, v_count, t0):
+    kind = 0 if item < v_count else (1 if item < t0 else 2)
+    return 3 * corner_mask + kind
+
+
+@njit(cache=True, inline="always")
+def _boxes_overlap(box, i, j) -> bool:
+    """Whether rows i and j of box (lo x, y, z, hi x, y, z) overlap."""
+    for d in range(3):
+        if box[i, d] > box[j, 3 + d] or box[j, d] > box[i, 3 + d]:
+            return False
+    return True
+
+
+@njit(cache=True, inline="always")
+def _spheres_apart(center, radius, a, b, reach) -> bool:
+    """True when the bounding spheres of items a and b are at least reach apart (then so are the
+    items): a cheap test before the exact distance."""
+    x = _sub(_row(center, a), _row(center, b))
+    gap = reach + radius[a] + radius[b]
+    return _dot(x, x) >= gap * gap
+
+
+@njit(cache=True)
+def _build_lists(sc):
+    """List every vertex-triangle and edge-edge pair (sharing no vertex) closer, at sc.build_q, than
+    thickness plus the two sides' half-skins. Sets the overflow flag when a buffer is too small
+    (counts then hold the sizes needed)."""
+    qb = sc.build_q
+    tris, edges = sc.tri_indices, sc.edge_indices
+    thickness = sc.thickness[0]
+    counts = sc.counts
+    skin = sc.skin
+    v_count, e_count = qb.shape[0], edges.shape[0]
+    t0 = v_count + e_count
+    _item_boxes(sc, qb)
+    # Cells about the size of a padded edge: each item overlaps a few cells, a cell holds few items.
+    length = 0.0
+    for e in range(e_count):
+        d = _sub(_row(qb, edges[e, 1]), _row(qb, edges[e, 0]))
+        length += math.sqrt(_dot(d, d))
+    cell = _CELL_FACTOR * (length / max(e_count, 1) + 2.0 * np.median(sc.item_pad[:v_count]))
+    inv = 1.0 / cell
+    sc.cell_start[:] = 0
+    total = _grid_pass(sc, inv, False)
+    counts[_ENTRIES] = total
+    if total > sc.cell_entries.shape[0]:
+        counts[_OVERFLOW] = 1
+        return
+    running = 0
+    for h in range(sc.cell_start.shape[0] - 1):
+        running += sc.cell_start[h]
+        sc.cell_start[h] = running
+    sc.cell_start[sc.cell_start.shape[0] - 1] = running
+    _grid_pass(sc, inv, True)
+
+    cap_vt, cap_ee = sc.vt_pairs.shape[0], sc.ee_pairs.shape[0]
+    ent, grouped, box, lo, hi = sc.cell_entries, sc.grouped_entries, sc.grouped_boxes, sc.item_lo, sc.item_hi
+    cell_start, center, radius = sc.cell_start, sc.item_center, sc.item_radius
+    vt_pairs, vt_distance, vt_rest_close = sc.vt_pairs, sc.vt_distance, sc.vt_rest_close
+    ee_pairs, ee_distance, ee_rest_close = sc.ee_pairs, sc.ee_distance, sc.ee_rest_close
+    group_start = np.zeros(_GROUPS + 1, np.int64)
+    group_fill = np.zeros(_GROUPS, np.int64)
+    n_vt = 0
+    n_ee = 0
+    for h in range(cell_start.shape[0] - 1):
+        first, end = cell_start[h], cell_start[h + 1]
+        if end - first < 2:
+            continue
+        # Sort the bucket's entries by (corner mask, item type) so that only pairs whose masks
+        # OR to 7 (the pairs this cell reports) are visited.
+        group_start[:] = 0
+        for i in range(first, end):
+            group_start[_group(ent[i, 0], ent[i, 2], v_count, t0) + 1] += 1
+        for g in range(_GROUPS):
+            group_start[g + 1] += group_start[g]
+            group_fill[g] = first + group_start[g]
+        for i in range(first, end):
+            g = _group(ent[i, 0], ent[i, 2], v_count, t0)
+            row = group_fill[g]
+            grouped[row, 0] = ent[i, 0]
+            grouped[row, 1] = ent[i, 1]
+            for d in range(3):  # the boxes next to each other: the pair loops read memory in order
+                box[row, d] = lo[ent[i, 0], d]
+                box[row, 3 + d] = hi[ent[i, 0], d]
+            group_fill[g] += 1
+        for m1 in range(8):
+            for m2 in range(8):
+                if m1 | m2 != 7:
+                    continue
+                # Vertex (mask m1) against triangle (mask m2).
+                for iv in range(first + group_start[3 * m1], first + group_start[3 * m1 + 1]):
+                    v = grouped[iv, 0]
+                    for it in range(first + group_start[3 * m2 + 2], first + group_start[3 * m2 + 3]):
+                        k = grouped[it, 0]
+                        if grouped[it, 1] != grouped[iv, 1] or not _boxes_overlap(box, iv, it):
+                            continue
+                        t = k - t0
+                        a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
+                        if v == a or v == b or v == c:
+                            continue
+                        reach = thickness + skin[v] + max(skin[a], skin[b], skin[c])
+                        if _spheres_apart(center, radius, v, k, reach):
+                            continue
+                        d = _vt_distance(qb, v, a, b, c)
+                        if d >= reach:
+                            continue
+                        if n_vt < cap_vt:
+                            vt_pairs[n_vt, 0] = v
+                            vt_pairs[n_vt, 1] = t
+                            vt_distance[n_vt] = d
+                            vt_rest_close[n_vt] = _UNKNOWN
+                        n_vt += 1
+                if m2 < m1:
+                    continue
+                # Edge (mask m1) against edge (mask m2), each unordered pair once.
+                for i1 in range(first + group_start[3 * m1 + 1], first + group_start[3 * m1 + 2]):
+                    k1 = grouped[i1, 0]
+                    a0, a1 = edges[k1 - v_count, 0], edges[k1 - v_count, 1]
+                    j0 = i1 + 1 if m1 == m2 else first + group_start[3 * m2 + 1]
+                    for i2 in range(j0, first + group_start[3 * m2 + 2]):
+                        k2 = grouped[i2, 0]
+                        if grouped[i2, 1] != grouped[i1, 1] or not _boxes_overlap(box, i1, i2):
+                            continue
+                        b0, b1 = edges[k2 - v_count, 0], edges[k2 - v_count, 1]
+                        if b0 == a0 or b0 == a1 or b1 == a0 or b1 == a1:
+                            continue
+                        reach = thickness + max(skin[a0], skin[a1]) + max(skin[b0], skin[b1])
+                        if _spheres_apart(center, radius, k1, k2, reach):
+                            continue
+                        d = _ee_distance(qb, a0, a1, b0, b1)
+                        if d >= reach:
+                            continue
+                        if n_ee < cap_ee:
+                            ee_pairs[n_ee, 0] = k1 - v_count
+                            ee_pairs[n_ee, 1] = k2 - v_count
+                            ee_distance[n_ee] = d
+                            ee_rest_close[n_ee] = _UNKNOWN
+                        n_ee += 1
+    counts[_VT_COUNT] = n_vt
+    counts[_EE_COUNT] = n_ee
+    counts[_REBUILDS] += 1
+    if n_vt > cap_vt or n_ee > cap_ee:
+        counts[_OVERFLOW] = 1
+
+
+@njit(cache=True)
+def _ensure_lists(q_prev, q, sc) -> bool:
+    """Make the pair lists valid for the path q_prev -> q and fill sc.deviation; rebuild them when
+    some vertex has moved more than its half-skin (relative to the mean motion) since they were
+    built. Returns False when a buffer overflowed (the substep must be repeated)."""
+    qb, dev, skin = sc.build_q, sc.deviation, sc.skin
+    v_count = q.shape[0]
+    mp = np.zeros(3)
+    mq = np.zeros(3)
+    for i in range(v_count):
+        for d in range(3):
+            mp[d] += q_prev[i, d] - qb[i, d]
+            mq[d] += q[i, d] - qb[i, d]
+    mp /= v_count
+    mq /= v_count
+    valid = sc.state[_FORCE_REBUILD] == 0.0
+    for i in range(v_count):
+        sp = 0.0
+        sq = 0.0
+        for d in range(3):
+            x = q_prev[i, d] - qb[i, d] - mp[d]
+            y = q[i, d] - qb[i, d] - mq[d]
+            sp += x * x
+            sq += y * y
+        dev[i] = math.sqrt(max(sp, sq))
+        if dev[i] > skin[i]:
+            valid = False
+    if valid:
+        return True
+    # Rebuild about the middle of the substep's path; each vertex's half-skin grows with its own
+    # motion in this substep (relative to the mean), so the lists last a few substeps.
+    m = np.zeros(3)
+    for i in range(v_count):
+        for d in range(3):
+            m[d] += q[i, d] - q_prev[i, d]
+    m /= v_count
+    smallest = 0.5 * SKIN_MIN_FACTOR * sc.thickness[0]
+    for i in range(v_count):
+        s = 0.0
+        for d in range(3):
+            x = 0.5 * (q[i, d] - q_prev[i, d] - m[d])
+            s += x * x
+            qb[i, d] = 0.5 * (q_prev[i, d] + q[i, d])
+        dev[i] = math.sqrt(s)
+        skin[i] = max(smallest, SKIN_GROWTH * dev[i])
+    sc.state[_FORCE_REBUILD] = 0.0
+    _build_lists(sc)
+    if sc.counts[_OVERFLOW]:
+        sc.state[_FORCE_REBUILD] = 1.0
+        return False
+    return True
+
+
+# --------------------------------------------------------------------------------------------
+# Proximity response with friction.
+
+
+@njit(cache=True)
+def _activate(q_prev, q, sc) -> int:
+    """Collect the pairs that may be closer than thickness this substep and their reference normal
+    from the start positions. Returns (vertex-triangle entries, all entries): edge-edge entries follow
+    the vertex-triangle ones and hold -1 - (index of the edge-edge pair)."""
+    thickness = sc.thickness[0]
+    dev = sc.deviation
+    tris, edges = sc.tri_indices, sc.edge_indices
+    vt_pairs, vt_distance, vt_rest_close = sc.vt_pairs, sc.vt_distance, sc.vt_rest_close
+    ee_pairs, ee_distance, ee_rest_close = sc.ee_pairs, sc.ee_distance, sc.ee_rest_close
+    active, active_ref, active_lambda = sc.active, sc.active_ref, sc.active_lambda
+    n = 0
+    rest_q = sc.rest_q
+    for k in range(sc.counts[_VT_COUNT]):
+        if vt_rest_close[k] == 1:
+            continue
+        v, t = vt_pairs[k, 0], vt_pairs[k, 1]
+        a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
+        if vt_distance[k] - dev[v] - max(dev[a], dev[b], dev[c]) >= thickness:
+            continue
+        if vt_rest_close[k] == _UNKNOWN:
+            vt_rest_close[k] = _vt_distance(rest_q, v, a, b, c) < thickness
+            if vt_rest_close[k] == 1:
+                continue
+        pa = _row(q_prev, a)
+        nrm = _cross(_sub(_row(q_prev, b), pa), _sub(_row(q_prev, c), pa))
+        ln = math.sqrt(_dot(nrm, nrm))
+        if ln * ln < _TINY:
+            continue
+        side = _dot(_sub(_row(q_prev, v), pa), nrm) / ln
+        if abs(side) < 1e-6 * thickness:  # on the plane at the start: take the side it is on now
+            pa_now = _row(q, a)
+            nrm_now = _cross(_sub(_row(q, b), pa_now), _sub(_row(q, c), pa_now))
+            side = _dot(_sub(_row(q, v), pa_now), nrm_now)
+        sign = 1.0 if side >= 0.0 else -1.0
+        active[n] = k
+        for d in range(3):
+            active_ref[n, d] = sign * nrm[d] / ln
+        active_lambda[n] = 0.0
+        n += 1
+    n_vt = n
+    for k in range(sc.counts[_EE_COUNT]):
+        if ee_rest_close[k] == 1:
+            continue
+        e, f = ee_pairs[k, 0], ee_pairs[k, 1]
+        a0, a1, b0, b1 = edges[e, 0], edges[e, 1], edges[f, 0], edges[f, 1]
+        if ee_distance[k] - max(dev[a0], dev[a1]) - max(dev[b0], dev[b1]) >= thickness:
+            continue
+        if ee_rest_close[k] == _UNKNOWN:
+            ee_rest_close[k] = _ee_distance(rest_q, a0, a1, b0, b1) < thickness
+            if ee_rest_close[k] == 1:
+                continue
+        x0, x1, y0, y1 = _row(q_prev, a0), _row(q_prev, a1), _row(q_prev, b0), _row(q_prev, b1)
+        d2, s, t = segment_segment_closest(x0, x1, y0, y1)
+        r = (
+            x0[0] + s * (x1[0] - x0[0]) - y0[0] - t * (y1[0] - y0[0]),
+            x0[1] + s * (x1[1] - x0[1]) - y0[1] - t * (y1[1] - y0[1]),
+            x0[2] + s * (x1[2] - x0[2]) - y0[2] - t * (y1[2] - y0[2]),
+        )
+        if d2 < (1e-6 * thickness) ** 2:  # touching at the start: use the edges' common normal
+            r = _cross(_sub(x1, x0), _sub(y1, y0))
+            d2 = _dot(r, r)
+            if d2 < _TINY:
+                continue
+        ln = math.sqrt(d2)
+        active[n] = -1 - k
+        for d in range(3):
+            active_ref[n, d] = r[d] / ln
+        active_lambda[n] = 0.0
+        n += 1
+    return n_vt, n
+
+
+@njit(cache=True, inline="always")
+def _vt_geometry(q, v, a, b, c, ref):
+    """Signed distance [m] of vertex v above triangle abc along the normal oriented like ref, the
+    normal, and the barycentric weights of v's projection (inside = all >= 0)."""
+    pa = _row(q, a)
+    ab, ac, ap = _sub(_row(q, b), pa), _sub(_row(q, c), pa), _sub(_row(q, v), pa)
+    nrm = _cross(ab, ac)
+    n2 = _dot(nrm, nrm)
+    if n2 < _TINY:
+        return np.inf, (0.0, 0.0, 0.0), 0.0, 0.0, 0.0
+    inv = 1.0 / math.sqrt(n2)
+    n = (nrm[0] * inv, nrm[1] * inv, nrm[2] * inv)
+    if _dot(n, (ref[0], ref[1], ref[2])) < 0.0:
+        n = (-n[0], -n[1], -n[2])
+    sd = _dot(ap, n)
+    wc = _dot(_cross(ab, ap), nrm) / n2
+    wb = _dot(_cross(ap, ac), nrm) / n2
+    return sd, n, 1.0 - wb - wc, wb, wc
+
+
+@njit(cache=True, inline="always")
+def _ee_geometry(q, a0, a1, b0, b1, ref):
+    """Signed distance [m] between edges a0-a1 and b0-b1 along their closest-point direction
+    oriented like ref (negative when they have passed through each other), the normal, and s, t."""
+    x0, x1, y0, y1 = _row(q, a0), _row(q, a1), _row(q, b0), _row(q, b1)
+    d2, s, t = segment_segment_closest(x0, x1, y0, y1)
+    diff = (
+        x0[0] + s * (x1[0] - x0[0]) - y0[0] - t * (y1[0] - y0[0]),
+        x0[1] + s * (x1[1] - x0[1]) - y0[1] - t * (y1[1] - y0[1]),
+        x0[2] + s * (x1[2] - x0[2]) - y0[2] - t * (y1[2] - y0[2]),
+    )
+    r = (ref[0], ref[1], ref[2])
+    along = _dot(diff, r)
+    if along > 0.0 and d2 > _TINY:
+        dist = math.sqrt(d2)
+        return dist, (diff[0] / dist, diff[1] / dist, diff[2] / dist), s, t
+    return along, r, s, t
+
+
+@njit(cache=True, inline="always")
+def _pair_displacement(q, q_prev, i0, i1, i2, i3, c0, c1, c2, c3, d):
+    """Component d of the relative displacement sum_i c_i (q_i - q_prev_i) of a pair [m]."""
+    return (
+        c0 * (q[i0, d] - q_prev[i0, d])
+        + c1 * (q[i1, d] - q_prev[i1, d])
+        + c2 * (q[i2, d] - q_prev[i2, d])
+        + c3 * (q[i3, d] - q_prev[i3, d])
+    )
+
+
+@njit(cache=True)
+def _apply_pairs(q, q_prev, inv_mass, touched, sc, n_vt, n_all, friction_pass):
+    """One Gauss-Seidel pass over the active pairs (normal correction), or the friction pass."""
+    thickness = sc.thickness[0]
+    mu = sc.friction[0]
+    tris, edges = sc.tri_indices, sc.edge_indices
+    vt_pairs, ee_pairs = sc.vt_pairs, sc.ee_pairs
+    active, active_ref, active_lambda = sc.active, sc.active_ref, sc.active_lambda
+    corrections = 0
+    for j in range(n_all):
+        k = active[j]
+        ref = active_ref[j]
+        if j < n_vt:
+            tri = vt_pairs[k, 1]
+            i0, i1, i2, i3 = vt_pairs[k, 0], tris[tri, 0], tris[tri, 1], tris[tri, 2]
+            sd, n, wa, wb, wc = _vt_geometry(q, i0, i1, i2, i3, ref)
+            if wa < 0.0 or wb < 0.0 or wc < 0.0:
+                continue
+            c0, c1, c2, c3 = 1.0, -wa, -wb, -wc
+        else:
+            e, f = ee_pairs[-1 - k, 0], ee_pairs[-1 - k, 1]
+            i0, i1, i2, i3 = edges[e, 0], edges[e, 1], edges[f, 0], edges[f, 1]
+            sd, n, sa, sb = _ee_geometry(q, i0, i1, i2, i3, ref)
+            c0, c1, c2, c3 = 1.0 - sa, sa, sb - 1.0, -sb
+        w0, w1, w2, w3 = inv_mass[i0], inv_mass[i1], inv_mass[i2], inv_mass[i3]
+        weight = c0 * c0 * w0 + c1 * c1 * w1 + c2 * c2 * w2 + c3 * c3 * w3
+        if weight <= 0.0:
+            continue
+        if not friction_pass:
+            if sd >= thickness:
+                continue
+            # C(x) = sum_i c_i x_i . n - thickness >= 0 (PBD inequality constraint, zero compliance).
+            lam = (thickness - sd) / weight
+            active_lambda[j] += lam
+            for d in range(3):
+                q[i0, d] += w0 * c0 * lam * n[d]
+                q[i1, d] += w1 * c1 * lam * n[d]
+                q[i2, d] += w2 * c2 * lam * n[d]
+                q[i3, d] += w3 * c3 * lam * n[d]
+            touched[i0] = touched[i1] = touched[i2] = touched[i3] = 1
+            corrections += 1
+            continue
+        lam = active_lambda[j]
+        if lam <= 0.0:
+            continue
+        # Coulomb friction on the relative displacement of the substep (as in clothsim.contact),
+        # distributed like the normal correction (Macklin et al. 2014, section 6.1).
+        r0 = _pair_displacement(q, q_prev, i0, i1, i2, i3, c0, c1, c2, c3, 0)
+        r1 = _pair_displacement(q, q_prev, i0, i1, i2, i3, c0, c1, c2, c3, 1)
+        r2 = _pair_displacement(q, q_prev, i0, i1, i2, i3, c0, c1, c2, c3, 2)
+        rn = r0 * n[0] + r1 * n[1] + r2 * n[2]
+        rel = (r0 - rn * n[0], r1 - rn * n[1], r2 - rn * n[2])
+        slip = math.sqrt(_dot(rel, rel))
+        if slip * slip < _TINY:
+            continue
+        limit = mu * lam * weight
+        scale = (1.0 if slip <= limit else limit / slip) / weight
+        for d in range(3):
+            q[i0, d] -= w0 * c0 * scale * rel[d]
+            q[i1, d] -= w1 * c1 * scale * rel[d]
+            q[i2, d] -= w2 * c2 * scale * rel[d]
+            q[i3, d] -= w3 * c3 * scale * rel[d]
+    sc.counts[_CONTACTS] += corrections
+
+
+@njit(cache=True)
+def solve_self_contacts(q_prev, q, inv_mass, touched, sc):
+    """Push apart every vertex-triangle and edge-edge pair closer than the thickness, with friction.
+
+    q_prev: positions at the start of the substep [m], (V, 3); q: positions after the solver's
+    constraint or force stage [m], (V, 3), changed in place. touched (V,) uint8 is set to 1 for
+    every particle moved. Returns False when a buffer overflowed (see `SelfCollision.needs_retry`).
+    """
+    if sc.enabled[0] == 0:
+        return True
+    if not _ensure_lists(q_prev, q, sc):
+        return False
+    n_vt, n_all = _activate(q_prev, q, sc)
+    for _ in range(SELF_CONTACT_ITERATIONS):
+        _apply_pairs(q, q_prev, inv_mass, touched, sc, n_vt, n_all, False)
+    if sc.friction[0] > 0.0:
+        _apply_pairs(q, q_prev, inv_mass, touched, sc, n_vt, n_all, True)
+    return True
+
+
+# --------------------------------------------------------------------------------------------
+# Continuous detection and failsafe.
+
+
+@njit(cache=True, inline="always")
+def _mean_displacement(q_prev, q, i0, i1, i2, i3):
+    """Mean displacement [m] of four vertices over the substep, as a 3-tuple."""
+    return (
+        0.25 * _pair_displacement(q, q_prev, i0, i1, i2, i3, 1.0, 1.0, 1.0, 1.0, 0),
+        0.25 * _pair_displacement(q, q_prev, i0, i1, i2, i3, 1.0, 1.0, 1.0, 1.0, 1),
+        0.25 * _pair_displacement(q, q_prev, i0, i1, i2, i3, 1.0, 1.0, 1.0, 1.0, 2),
+    )
+
+
+@njit(cache=True, inline="always")
+def _relative_displacement(q_prev, q, i, m0, m1, m2):
+    x0 = q[i, 0] - q_prev[i, 0] - m0
+    x1 = q[i, 1] - q_prev[i, 1] - m1
+    x2 = q[i, 2] - q_prev[i, 2] - m2
+    return math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+
+
+@njit(cache=True)
+def _vt_ccd(q_prev, q, v, a, b, c, gap) -> float:
+    """Additive CCD of vertex v against triangle abc on the path q_prev -> q (t from 0 to 1).
+
+    Returns 1.0 when they stay apart by min(gap, CCD_SEPARATION * d0) all along, else a time t < 1
+    up to which they certainly do (where they come that close, or the step budget ran out)."""
+    # Bound on the rate of change of the distance (Li et al. 2021, eq. 8): relative to the mean
+    # displacement m, |dv - m| + max_j |dt_j - m|.
+    m0, m1, m2 = _mean_displacement(q_prev, q, v, a, b, c)
+    lt = max(
+        _relative_displacement(q_prev, q, a, m0, m1, m2),
+        _relative_displacement(q_prev, q, b, m0, m1, m2),
+        _relative_displacement(q_prev, q, c, m0, m1, m2),
+    )
+    rate = _relative_displacement(q_prev, q, v, m0, m1, m2) + lt
+    if rate <= 0.0:
+        return 1.0
+    d2, _, _, _ = point_triangle_closest(_row(q_prev, v), _row(q_prev, a), _row(q_prev, b), _row(q_prev, c))
+    dist = math.sqrt(d2)
+    if dist <= 0.0:
+        return 1.0  # touching already at the start: nothing this stage can restore
+    target = min(gap, CCD_SEPARATION * dist)
+    t = 0.0
+    for _ in range(CCD_MAX_ITERATIONS):
+        if dist <= target:
+            return t
+        # Li et al. 2021, eq. 10: no closer than target within (dist - target) / rate.
+        step = (dist - target) / rate
+        if t + step >= 1.0:
+            return 1.0
+        t += step
+        d2, _, _, _ = point_triangle_closest(
+            _lerp(q_prev, q, v, t), _lerp(q_prev, q, a, t), _lerp(q_prev, q, b, t), _lerp(q_prev, q, c, t)
+        )
+        dist = math.sqrt(d2)
+    return t
+
+
+@njit(cache=True)
+def _ee_ccd(q_prev, q, a0, a1, b0, b1, gap) -> float:
+    """Additive CCD of edge a0-a1 against edge b0-b1 (as `_vt_ccd`)."""
+    m0, m1, m2 = _mean_displacement(q_prev, q, a0, a1, b0, b1)
+    rate = max(
+        _relative_displacement(q_prev, q, a0, m0, m1, m2), _relative_displacement(q_prev, q, a1, m0, m1, m2)
+    ) + max(
+        _relative_displacement(q_prev, q, b0, m0, m1, m2), _relative_displacement(q_prev, q, b1, m0, m1, m2)
+    )
+    if rate <= 0.0:
+        return 1.0
+    d2, _, _ = segment_segment_closest(_row(q_prev, a0), _row(q_prev, a1), _row(q_prev, b0), _row(q_prev, b1))
+    dist = math.sqrt(d2)
+    if dist <= 0.0:
+        return 1.0
+    target = min(gap, CCD_SEPARATION * dist)
+    t = 0.0
+    for _ in range(CCD_MAX_ITERATIONS):
+        if dist <= target:
+            return t
+        step = (dist - target) / rate
+        if t + step >= 1.0:
+            return 1.0
+        t += step
+        d2, _, _ = segment_segment_closest(
+            _lerp(q_prev, q, a0, t), _lerp(q_prev, q, a1, t), _lerp(q_prev, q, b0, t), _lerp(q_prev, q, b1, t)
+        )
+        dist = math.sqrt(d2)
+    return t
+
+
+@njit(cache=True, inline="always")
+def _shorten(q, q_prev, q_end, inv_mass, alpha, touched, changed, i, beta, pass_index) -> bool:
+    """Scale free vertex i's step of this substep by beta (alpha[i] is the fraction of q_end - q_prev
+    it keeps); True when the step got shorter."""
+    if inv_mass[i] == 0.0:
+        return False
+    new = alpha[i] * beta
+    if new < FAILSAFE_MIN_STEP:
+        new = 0.0
+    if new >= alpha[i]:
+        return False
+    alpha[i] = new
+    for d in range(3):
+        q[i, d] = q_prev[i, d] + new * (q_end[i, d] - q_prev[i, d])
+    changed[i] = pass_index
+    touched[i] = 1
+    return True
+
+
+@njit(cache=True)
+def prevent_self_crossing(q_prev, q, inv_mass, touched, sc):
+    """Continuous detection on the straight paths q_prev -> q; the free vertices of every pair that
+    would come too close stop short, at CCD_BACKOFF times the time up to which the pair is safe
+    (in place on q), and the pairs they belong to are tested again, until none is left.
+
+    The paths stay straight (a vertex only ever shortens its own step), so a pair that passes the
+    test on the final paths cannot cross; starting from an intersection-free q_prev, q is
+    intersection-free too. Must be the last change to q in a substep. Returns False when a buffer
+    overflowed.
+    """
+    if sc.enabled[0] == 0:
+        return True
+    if not _ensure_lists(q_prev, q, sc):
+        return False
+    thickness = sc.thickness[0]
+    gap = CCD_GAP_FACTOR * thickness
+    dev = sc.deviation
+    tris, edges = sc.tri_indices, sc.edge_indices
+    vt_pairs, vt_distance, ee_pairs, ee_distance = sc.vt_pairs, sc.vt_distance, sc.ee_pairs, sc.ee_distance
+    n_vt, n_ee = sc.counts[_VT_COUNT], sc.counts[_EE_COUNT]
+    changed, alpha, q_end = sc.failsafe_pass, sc.failsafe_step, sc.failsafe_end
+    changed[:] = 0
+    alpha[:] = 1.0
+    for i in range(q.shape[0]):
+        for d in range(3):
+            q_end[i, d] = q[i, d]
+    any_change = False
+    settled = False
+    for p in range(1, FAILSAFE_MAX_PASSES + 1):
+        change = False
+        for k in range(n_vt):
+            v, t = vt_pairs[k, 0], vt_pairs[k, 1]
+            a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
+            if p == 1:
+                if vt_distance[k] - dev[v] - max(dev[a], dev[b], dev[c]) > gap:
+                    continue
+            elif max(changed[v], changed[a], changed[b], changed[c]) != p - 1:
+                continue
+            safe = _vt_ccd(q_prev, q, v, a, b, c, gap)
+            if safe < 1.0:
+                beta = CCD_BACKOFF * safe
+                for i in (v, a, b, c):
+                    change |= _shorten(q, q_prev, q_end, inv_mass, alpha, touched, changed, i, beta, p)
+        for k in range(n_ee):
+            e, f = ee_pairs[k, 0], ee_pairs[k, 1]
+            a0, a1, b0, b1 = edges[e, 0], edges[e, 1], edges[f, 0], edges[f, 1]
+            if p == 1:
+                if ee_distance[k] - max(dev[a0], dev[a1]) - max(dev[b0], dev[b1]) > gap:
+                    continue
+            elif max(changed[a0], changed[a1], changed[b0], changed[b1]) != p - 1:
+                continue
+            safe = _ee_ccd(q_prev, q, a0, a1, b0, b1, gap)
+            if safe < 1.0:
+                beta = CCD_BACKOFF * safe
+                for i in (a0, a1, b0, b1):
+                    change |= _shorten(q, q_prev, q_end, inv_mass, alpha, touched, changed, i, beta, p)
+        if not change:
+            settled = True
+            break
+        any_change = True
+    if not settled:
+        # No fixed point within the pass budget: the start state is intersection-free, use it.
+        for i in range(q.shape[0]):
+            _shorten(q, q_prev, q_end, inv_mass, alpha, touched, changed, i, 0.0, FAILSAFE_MAX_PASSES + 1)
+        sc.counts[_ALL_REVERTED] += 1
+    if any_change:
+        sc.counts[_FAILSAFE] += 1
+        for i in range(q.shape[0]):
+            if changed[i] != 0:
+                sc.counts[_REVERTED] += 1
+    return True
+
+
+# --------------------------------------------------------------------------------------------
+# Python side: allocation and growth.
+
+
+def cloth_edges(tri_indices: np.ndarray) -> np.ndarray:
+    """Unique edges (E, 2) int32 of a triangle mesh, each as (lower index, higher index), sorted."""
+    t = np.asarray(tri_indices, np.int64)
+    e = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])
+    e.sort(axis=1)
+    return np.unique(e, axis=0).astype(np.int32)
+
+
+def _table_size(n: int) -> int:
+    return 1 << max(4, int(2 * max(n, 1) - 1).bit_length())
+
+
+class SelfCollision:
+    """Self-collision of one cloth: owns the kernels' arrays (`arrays`) and grows them on demand.
+
+    Args:
+        model: the cloth's `clothsim.model.Model` (triangles, rest positions, thickness, material).
+        enabled: False gives arrays that make both stages return at once.
+        thickness: collision thickness [m]; default the model's.
+        friction: cloth-on-cloth Coulomb coefficient; default the model material's.
+
+    A solver passes `arrays` to `solve_self_contacts` and `prevent_self_crossing` inside its substep
+    kernel, then calls `needs_retry()`: when it returns True the buffers have been grown and the
+    substep must be run again from the same input state.
+    """
+
+    def __init__(
+        self, model, *, enabled: bool = True, thickness: float | None = None, friction: float | None = None
+    ):
+        self.enabled = bool(enabled)
+        thickness = float(model.thickness if thickness is None else thickness)
+        friction = float(model.material.friction if friction is None else friction)
+        if self.enabled:
+            tris = np.ascontiguousarray(model.tri_indices, np.int32)
+            edges = cloth_edges(tris)
+            rest = np.ascontiguousarray(model.particle_rest_q, np.float64)
+        else:
+            tris = np.zeros((0, 3), np.int32)
+            edges = np.zeros((0, 2), np.int32)
+            rest = np.zeros((0, 3), np.float64)
+        v, e = len(rest), len(edges)
+        items = v + e + len(tris)
+        capacity = max(64, 4 * (v + e))
+        self.arrays = SelfCollisionArrays(
+            enabled=np.array([1 if self.enabled else 0], np.int64),
+            thickness=np.array([thickness]),
+            friction=np.array([friction]),
+            state=np.array([1.0]),
+            counts=np.zeros(_COUNTS_SIZE, np.int64),
+            tri_indices=tris,
+            edge_indices=edges,
+            rest_q=rest,
+            build_q=rest.copy(),
+            deviation=np.zeros(v),
+            skin=np.zeros(v),
+            vt_pairs=np.zeros((capacity, 2), np.int32),
+            vt_distance=np.zeros(capacity),
+            vt_rest_close=np.zeros(capacity, np.uint8),
+            ee_pairs=np.zeros((capacity, 2), np.int32),
+            ee_distance=np.zeros(capacity),
+            ee_rest_close=np.zeros(capacity, np.uint8),
+            active=np.zeros(2 * capacity, np.int64),
+            active_ref=np.zeros((2 * capacity, 3)),
+            active_lambda=np.zeros(2 * capacity),
+            item_lo=np.zeros((items, 3)),
+            item_hi=np.zeros((items, 3)),
+            item_pad=np.zeros(items),
+            item_center=np.zeros((items, 3)),
+            item_radius=np.zeros(items),
+            cell_start=np.zeros(_table_size(items) + 1, np.int64),
+            cell_entries=np.zeros((max(64, 8 * items), 3), np.int64),
+            grouped_entries=np.zeros((max(64, 8 * items), 2), np.int64),
+            grouped_boxes=np.zeros((max(64, 8 * items), 6)),
+            item_cell=np.zeros((items, 3), np.int64),
+            failsafe_pass=np.zeros(v, np.int32),
+            failsafe_step=np.ones(v),
+            failsafe_end=np.zeros((v, 3)),
+        )
+
+    def needs_retry(self) -> bool:
+        """After a substep: True (and the buffers grown) when it overflowed and must be repeated."""
+        a = self.arrays
+        if not a.counts[_OVERFLOW]:
+            return False
+        if a.counts[_ENTRIES] > a.cell_entries.shape[0]:
+            rows = int(1.5 * a.counts[_ENTRIES]) + 64
+            a = a._replace(
+                cell_entries=np.zeros((rows, 3), np.int64),
+                grouped_entries=np.zeros((rows, 2), np.int64),
+                grouped_boxes=np.zeros((rows, 6)),
+            )
+        need = int(max(a.counts[_VT_COUNT], a.counts[_EE_COUNT]))
+        capacity = max(a.vt_pairs.shape[0], int(1.5 * need) + 64)
+        self.arrays = a._replace(
+            vt_pairs=np.zeros((capacity, 2), np.int32),
+            vt_distance=np.zeros(capacity),
+            vt_rest_close=np.zeros(capacity, np.uint8),
+            ee_pairs=np.zeros((capacity, 2), np.int32),
+            ee_distance=np.zeros(capacity),
+            ee_rest_close=np.zeros(capacity, np.uint8),
+            active=np.zeros(2 * capacity, np.int64),
+            active_ref=np.zeros((2 * capacity, 3)),
+            active_lambda=np.zeros(2 * capacity),
+        )
+        self.arrays.counts[_OVERFLOW] = 0
+        self.arrays.counts[_VT_COUNT] = 0
+        self.arrays.counts[_EE_COUNT] = 0
+        self.arrays.state[_FORCE_REBUILD] = 1.0
+        return True
+
+    def invalidate(self) -> None:
+        """Rebuild the pair lists at the next substep (after positions were set from outside)."""
+        self.arrays.state[_FORCE_REBUILD] = 1.0
+
+    @property
+    def stats(self) -> dict[str, int]:
+        """Counters since construction: list rebuilds, contact corrections, failsafe events (substeps
+        in which it stopped vertices short), vertices it stopped short, substeps in which it
+        reverted every vertex, and the current list sizes."""
+        c = self.arrays.counts
+        return {
+            "vertex_triangle_pairs": int(c[_VT_COUNT]),
+            "edge_edge_pairs": int(c[_EE_COUNT]),
+            "rebuilds": int(c[_REBUILDS]),
+            "contact_corrections": int(c[_CONTACTS]),
+            "failsafe_events": int(c[_FAILSAFE]),
+            "failsafe_vertices": int(c[_REVERTED]),
+            "all_reverted": int(c[_ALL_REVERTED]),
+        }
