@@ -3,9 +3,18 @@
 from clothsim.materials import MATERIAL_PRESETS, Material
 from clothsim.results import Result, ResultError, load_result
 from clothsim.scene import (
+    BoxSpec,
+    CapsuleSpec,
     ClothSpec,
+    ColliderSpec,
+    CylinderSpec,
+    KeyframeSpec,
+    MeshSpec,
     OutputSettings,
+    PinKeyframeSpec,
+    PinSpec,
     PlaneSpec,
+    RenderSettings,
     Scene,
     SceneError,
     SimulationSettings,
@@ -15,11 +24,20 @@ from clothsim.scene import (
 from clothsim.simulation import Simulation, SimulationError
 
 __all__ = [
+    "BoxSpec",
+    "CapsuleSpec",
     "ClothSpec",
+    "ColliderSpec",
+    "CylinderSpec",
+    "KeyframeSpec",
     "MATERIAL_PRESETS",
     "Material",
+    "MeshSpec",
     "OutputSettings",
+    "PinKeyframeSpec",
+    "PinSpec",
     "PlaneSpec",
+    "RenderSettings",
     "Result",
     "ResultError",
     "Scene",

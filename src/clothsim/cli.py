@@ -325,6 +325,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     scenes = sub.add_parser("scenes", help="list the bundled scenes")
     scenes.set_defaults(func=_cmd_scenes)
+
+    from clothsim.check import add_check_command  # the checker shares no code with the solver
+
+    add_check_command(sub)
     return parser
 
 
