@@ -31,15 +31,26 @@ def small_scene(
         simulation=SimulationSettings(
             duration=duration, solver=solver, substeps=substeps, gravity=gravity, precision=precision
         ),
-        cloth=ClothSpec(resolution=(resolution, resolution), size=(size, size), center=center,
-                        overrides=overrides, **cloth_keys),
+        cloth=ClothSpec(
+            resolution=(resolution, resolution),
+            size=(size, size),
+            center=center,
+            overrides=overrides,
+            **cloth_keys,
+        ),
         colliders=tuple(colliders),
     ).validated()
 
 
 _MATERIAL_FIELDS = {
-    "density", "stretch_stiffness", "shear_stiffness", "bend_stiffness", "damping",
-    "internal_damping", "thickness", "friction",
+    "density",
+    "stretch_stiffness",
+    "shear_stiffness",
+    "bend_stiffness",
+    "damping",
+    "internal_damping",
+    "thickness",
+    "friction",
 }
 
 
@@ -49,8 +60,10 @@ def lecture_scene(resolution: int = 32, **kw) -> Scene:
         resolution=resolution,
         size=1.0,
         center=(0.0, 0.6, 0.0),
-        colliders=(SphereSpec(center=(0, 0, 0), radius=0.3, friction=0.4),
-                   PlaneSpec(point=(0, -0.6, 0), normal=(0, 1, 0), friction=0.5)),
+        colliders=(
+            SphereSpec(center=(0, 0, 0), radius=0.3, friction=0.4),
+            PlaneSpec(point=(0, -0.6, 0), normal=(0, 1, 0), friction=0.5),
+        ),
         **kw,
     )
 

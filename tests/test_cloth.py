@@ -16,7 +16,11 @@ def test_grid_vertex_order_matches_design():
     topo = grid_cloth(size, (nx, nz), c)
     for j in range(nz):
         for i in range(nx):
-            expected = (c[0] - size[0] / 2 + i * size[0] / (nx - 1), c[1], c[2] - size[1] / 2 + j * size[1] / (nz - 1))
+            expected = (
+                c[0] - size[0] / 2 + i * size[0] / (nx - 1),
+                c[1],
+                c[2] - size[1] / 2 + j * size[1] / (nz - 1),
+            )
             np.testing.assert_allclose(topo.rest_q[j * nx + i], expected, atol=1e-12)
 
 

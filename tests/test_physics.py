@@ -36,7 +36,9 @@ def test_free_fall_follows_the_parabola(solver, precision):
     """
     # XPBD is stable at any step; the explicit mass-spring solver takes its stable default.
     substeps = 10 if solver is SolverName.XPBD else None
-    scene = small_scene(solver=solver, resolution=8, damping=0.0, precision=precision, duration=0.5, substeps=substeps)
+    scene = small_scene(
+        solver=solver, resolution=8, damping=0.0, precision=precision, duration=0.5, substeps=substeps
+    )
     sim = clothsim.Simulation(scene)
     y0 = sim.positions[:, 1].mean()
     for _ in range(scene.simulation.frame_count):
@@ -62,17 +64,30 @@ def _one_spring_model(k: float, m: float, length: float, damping_ratio: float):
     q = np.array([[0.0, 1.0, 0.0], [0.0, 1.0 - length, 0.0]])
     tris = np.array([[0, 1, 0]], np.int32)  # unused: no drag, no bending
     topo = ClothTopology(
-        rest_q=q, tri_indices=tris, vertex_area=np.array([1.0, 1.0]),
-        stretch_indices=np.array([[0, 1]], np.int32), stretch_weight=np.array([1.0]),
-        shear_indices=np.zeros((0, 2), np.int32), shear_weight=np.zeros(0),
-        bend_spring_indices=np.zeros((0, 2), np.int32), bend_spring_half_length=np.zeros(0),
-        bend_indices=np.zeros((0, 4), np.int32), bend_weight=np.zeros(0), grid_shape=None,
+        rest_q=q,
+        tri_indices=tris,
+        vertex_area=np.array([1.0, 1.0]),
+        stretch_indices=np.array([[0, 1]], np.int32),
+        stretch_weight=np.array([1.0]),
+        shear_indices=np.zeros((0, 2), np.int32),
+        shear_weight=np.zeros(0),
+        bend_spring_indices=np.zeros((0, 2), np.int32),
+        bend_spring_half_length=np.zeros(0),
+        bend_indices=np.zeros((0, 4), np.int32),
+        bend_weight=np.zeros(0),
+        grid_shape=None,
         shear_in_stretch=True,
     )
     # Rayleigh damping c = beta k with beta = 2 zeta sqrt(m / k): damping ratio zeta.
     beta = 2 * damping_ratio * math.sqrt(m / k)
-    material = Material(density=m, stretch_stiffness=k, shear_stiffness=0.0, bend_stiffness=0.0,
-                        damping=0.0, internal_damping=beta)
+    material = Material(
+        density=m,
+        stretch_stiffness=k,
+        shear_stiffness=0.0,
+        bend_stiffness=0.0,
+        damping=0.0,
+        internal_damping=beta,
+    )
     return build_model(topo, material, pinned=np.array([0]), dtype=np.float64)
 
 
@@ -103,8 +118,12 @@ def test_hanging_spring_static_stretch_is_mg_over_k(solver):
 
 def _settle_on_sphere(solver):
     scene = small_scene(
-        solver=solver, resolution=7, size=0.12, center=(0.0, 0.31, 0.0),
-        colliders=(SphereSpec(radius=0.3, friction=0.8),), duration=1.5,
+        solver=solver,
+        resolution=7,
+        size=0.12,
+        center=(0.0, 0.31, 0.0),
+        colliders=(SphereSpec(radius=0.3, friction=0.8),),
+        duration=1.5,
     )
     sim = clothsim.Simulation(scene)
     for _ in range(scene.simulation.frame_count):
@@ -159,10 +178,16 @@ def _slope_run(solver, angle_deg: float, mu: float, seconds: float = 0.5):
     a = math.radians(angle_deg)
     thickness = 0.004
     scene = small_scene(
-        solver=solver, resolution=8, size=0.2, center=(0.0, thickness, 0.0),
+        solver=solver,
+        resolution=8,
+        size=0.2,
+        center=(0.0, thickness, 0.0),
         colliders=(PlaneSpec(point=(0, 0, 0), normal=(0, 1, 0), friction=mu),),
-        gravity=(G * math.sin(a), -G * math.cos(a), 0.0), duration=seconds, thickness=thickness,
-        damping=0.0, precision="float64",
+        gravity=(G * math.sin(a), -G * math.cos(a), 0.0),
+        duration=seconds,
+        thickness=thickness,
+        damping=0.0,
+        precision="float64",
     )
     sim = clothsim.Simulation(scene)
     x0 = sim.positions[:, 0].mean()

@@ -58,9 +58,22 @@ def test_killed_run_leaves_finished_frames_readable(tmp_path):
     """kill -9 in the middle of a run: the frames already written load; a partial frame is ignored."""
     out = tmp_path / "killed"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "clothsim.cli", "run", "sphere", "--resolution", "24", "--duration", "60",
-         "--out", str(out), "--quiet"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        [
+            sys.executable,
+            "-m",
+            "clothsim.cli",
+            "run",
+            "sphere",
+            "--resolution",
+            "24",
+            "--duration",
+            "60",
+            "--out",
+            str(out),
+            "--quiet",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
     )
     try:
         deadline = time.time() + 120
@@ -87,7 +100,9 @@ def run_cli(*args: str, cwd=None) -> subprocess.CompletedProcess:
 
 
 def test_cli_run_writes_a_result_and_a_summary(tmp_path):
-    proc = run_cli("run", "sphere", "--resolution", "16", "--frames", "6", "--out", str(tmp_path / "r"), "--quiet")
+    proc = run_cli(
+        "run", "sphere", "--resolution", "16", "--frames", "6", "--out", str(tmp_path / "r"), "--quiet"
+    )
     assert proc.returncode == 0, proc.stderr
     assert "6 frames" in proc.stdout and "real time" in proc.stdout and str(tmp_path / "r") in proc.stdout
     result = load_result(tmp_path / "r")
@@ -95,8 +110,22 @@ def test_cli_run_writes_a_result_and_a_summary(tmp_path):
 
 
 def test_cli_overrides_reach_the_result(tmp_path):
-    proc = run_cli("run", "hanging", "--resolution", "8", "6", "--duration", "0.1", "--solver", "mass-spring",
-                   "--substeps", "400", "--out", str(tmp_path / "r"), "--quiet")
+    proc = run_cli(
+        "run",
+        "hanging",
+        "--resolution",
+        "8",
+        "6",
+        "--duration",
+        "0.1",
+        "--solver",
+        "mass-spring",
+        "--substeps",
+        "400",
+        "--out",
+        str(tmp_path / "r"),
+        "--quiet",
+    )
     assert proc.returncode == 0, proc.stderr
     result = load_result(tmp_path / "r")
     scene = result.scene
@@ -130,7 +159,9 @@ def test_cli_bad_scene_file_exits_2(tmp_path):
     bad.write_text("[[colliders]]\nshape = 'sphere'\nradius = -0.3\n")
     proc = run_cli("run", str(bad), "--out", str(tmp_path / "r"))
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
-    assert f"{bad}: [[colliders]] #1" in proc.stderr and "radius = -0.3" in proc.stderr and "> 0" in proc.stderr
+    assert (
+        f"{bad}: [[colliders]] #1" in proc.stderr and "radius = -0.3" in proc.stderr and "> 0" in proc.stderr
+    )
     assert not (tmp_path / "r").exists()
 
 
@@ -146,8 +177,7 @@ def test_cli_refuses_to_overwrite_a_foreign_directory(tmp_path):
 def test_cli_blow_up_exits_1_and_keeps_earlier_frames(tmp_path, capsys):
     scene = tmp_path / "unstable.toml"
     scene.write_text(
-        '[simulation]\nsolver = "mass-spring"\nsubsteps = 1\nduration = 2.0\n'
-        "[cloth]\nresolution = [16, 16]\n"
+        '[simulation]\nsolver = "mass-spring"\nsubsteps = 1\nduration = 2.0\n[cloth]\nresolution = [16, 16]\n'
     )
     code = main(["run", str(scene), "--out", str(tmp_path / "r"), "--quiet"])
     err = capsys.readouterr().err

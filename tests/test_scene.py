@@ -42,11 +42,16 @@ def test_defaults_fill_in_an_empty_scene(tmp_path):
 
 
 def test_material_overrides_replace_single_fields(tmp_path):
-    scene = clothsim.load_scene(write(tmp_path, """
+    scene = clothsim.load_scene(
+        write(
+            tmp_path,
+            """
         [cloth]
         material = "denim"
         density = 0.5
-    """))
+    """,
+        )
+    )
     m = scene.cloth.resolved_material()
     assert m.density == 0.5
     assert m.stretch_stiffness == clothsim.MATERIAL_PRESETS["denim"].stretch_stiffness

@@ -38,7 +38,8 @@ def vertex_normals(q, tri_indices, normals):
 def integrate_velocity(qd, accel, inv_mass, normals, drag, dt, qd_out):
     """qd_out = qd + dt * accel, then air drag on the normal component: v_n *= exp(-drag dt).
 
-    accel is (1, 3) (gravity only) or (V, 3) (per particle). The exponential makes the drag unconditionally stable.
+    accel is (1, 3) (gravity only) or (V, 3) (per particle). The exponential makes the drag
+    unconditionally stable.
     Pinned particles (inv_mass 0) are kinematic: they keep their velocity (zero for a fixed pin,
     the path's for an animated one, see clothsim.pins).
     """

@@ -38,8 +38,9 @@ from clothsim.solvers.common import (
 __all__ = ["XPBDSolver", "XPBD_SUBSTEP_RATE"]
 
 XPBD_SUBSTEP_RATE = 600.0
-"""Default substeps per simulated second [1/s]; at this rate every preset at 64x64 keeps its
-stretch under gravity within a few per cent (see tests/test_solvers.py::test_default_substeps_keep_stretch)."""
+"""Default substeps per simulated second [1/s] (20 per frame at 30 fps). Measured on the lecture's
+scene at 64x64 (cotton): mean spring strain 0.7 %, 99th percentile 9 %, at the sphere's top where
+friction holds the cloth; more substeps lower it (40 per frame: 99th percentile 4 %)."""
 
 
 @njit(cache=True, parallel=True)
