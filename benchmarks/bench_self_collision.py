@@ -27,8 +27,10 @@ from pathlib import Path
 import numpy as np
 
 import clothsim
-from clothsim.cli import bundled_scene_path
 from clothsim.cloth import grid_cloth
+
+# The pile stress scene lives with the benchmarks while self-collision is off by default.
+PILE_SCENE = Path(__file__).resolve().parents[1] / "benchmarks" / "scenes" / "pile.toml"
 
 
 def write_pile_cloth(path: Path, n: int, *, size: float = 1.0, bottom: float = 0.3, tilt_deg: float = 15.0):
@@ -63,7 +65,7 @@ def main(argv=None) -> None:
     parser.add_argument("--solver", default="xpbd", choices=["xpbd", "mass-spring"])
     args = parser.parse_args(argv)
 
-    base = clothsim.load_scene(bundled_scene_path("pile"))
+    base = clothsim.load_scene(PILE_SCENE)
     base = replace(base, simulation=replace(base.simulation, solver=args.solver))
     rows = []
     with tempfile.TemporaryDirectory() as tmp:

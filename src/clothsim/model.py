@@ -20,8 +20,21 @@ per-particle masses and per-spring / per-element stiffnesses:
   k h^4 kappa^4 / 18 does not depend on h);
 - damping: c = internal_damping * k for every spring (Rayleigh damping).
 
-Springs and bending elements are stored sorted by colour: no two elements of one colour share a
-particle, so a colour can be processed in parallel, in a fixed order, with no races.
+Constraint layouts for race-free parallel Gauss-Seidel, deterministic whatever the number of
+threads: elements are grouped into blocks, and the blocks into colours such that no two blocks of
+one colour share a particle; a colour's blocks run in parallel, each block serially in its stored
+order, and the colours one after the other.
+
+- Springs (`color_blocks`): one colour per greedy element colour, cut into blocks of
+  COLOR_BLOCK_SIZE. This is plain colour-by-colour Gauss-Seidel. The order matters beyond speed:
+  the position-based solver conserves angular momentum only to first order in the corrections,
+  and of the orders we measured (colours, rows of strips, strips sorted by colour, interleaved)
+  the colour order gave both the least stretch and the least spurious spin of a symmetric drape.
+- Dihedral bending elements (`block_elements`): the particles are cut into strips along the
+  cloth's longest side; the elements inside one strip form its block and the elements across
+  two strips an interface block; the strips' blocks take one colour and the interfaces another.
+  A sweep costs two parallel launches instead of one per element colour (eighteen on a grid),
+  and the bending order does not change the drape measurably (bending is soft).
 """
 
 from __future__ import annotations
@@ -35,11 +48,32 @@ from clothsim.cloth import ClothTopology
 from clothsim.constraints import dihedral_angle
 from clothsim.materials import Material
 
-__all__ = ["Model", "build_model", "color_elements", "BEND_REFERENCE_CURVATURE"]
+__all__ = [
+    "Model",
+    "build_model",
+    "block_elements",
+    "color_blocks",
+    "particle_strips",
+    "BEND_REFERENCE_CURVATURE",
+    "BLOCK_STRIP_ROWS",
+    "BLOCK_COLORS_MAX",
+    "COLOR_BLOCK_SIZE",
+]
 
 BEND_REFERENCE_CURVATURE = 20.0
 """Curvature [1/m] at which the mass-spring model's bending springs match the fabric's bending
 rigidity (a 5 cm bend radius, typical of drapes and folds)."""
+
+BLOCK_STRIP_ROWS = 4
+"""Target thickness of a block's strip, in particle rows (a square cloth of V particles has
+sqrt(V) rows): a dihedral element reaches at most two rows across, so strips at least this thick
+keep every interface block apart from the next one and the blocks need only two colours."""
+
+COLOR_BLOCK_SIZE = 512
+"""Elements per block of a colour layout (`color_blocks`)."""
+
+BLOCK_COLORS_MAX = 64
+"""Upper bound on block colours (a mesh whose vertex strips interleave badly needs more than two)."""
 
 
 @dataclass
@@ -57,14 +91,17 @@ class Model:
         spring_rest_length: rest length [m], shape (S,).
         spring_stiffness: stiffness [N/m], shape (S,).
         spring_damping: damping coefficient [N s/m], shape (S,).
-        spring_color_offsets: springs of colour c are [offsets[c], offsets[c+1]), int64.
+        spring_block_offsets: springs of block b are [offsets[b], offsets[b+1]), int64
+            (`color_blocks` layout).
+        spring_block_color_offsets: blocks of colour c are [offsets[c], offsets[c+1]), int64.
         bend_spring_indices, bend_spring_rest_length, bend_spring_stiffness [N/m],
-        bend_spring_damping [N s/m], bend_spring_color_offsets: bending springs (mass-spring).
+        bend_spring_damping [N s/m]: bending springs (mass-spring), in the builder's order.
         bend_indices: dihedral elements (edge v0, edge v1, wing A, wing B), shape (B, 4), int32.
         bend_rest_angle: rest dihedral angle [rad], shape (B,).
         bend_stiffness: hinge stiffness k [N m] of each element (energy k (theta - theta0)^2 / 2,
             theta in rad), shape (B,).
-        bend_color_offsets: colour ranges of the dihedral elements.
+        bend_block_offsets, bend_block_color_offsets: blocks of the dihedral elements
+            (`block_elements` layout), int64.
         gravity: gravitational acceleration [m/s^2], shape (3,), float64.
         drag: air drag rate on motion normal to the cloth [1/s].
         damping_time: stiffness-proportional damping time [s] of the springs.
@@ -81,16 +118,17 @@ class Model:
     spring_rest_length: np.ndarray
     spring_stiffness: np.ndarray
     spring_damping: np.ndarray
-    spring_color_offsets: np.ndarray
+    spring_block_offsets: np.ndarray
+    spring_block_color_offsets: np.ndarray
     bend_spring_indices: np.ndarray
     bend_spring_rest_length: np.ndarray
     bend_spring_stiffness: np.ndarray
     bend_spring_damping: np.ndarray
-    bend_spring_color_offsets: np.ndarray
     bend_indices: np.ndarray
     bend_rest_angle: np.ndarray
     bend_stiffness: np.ndarray
-    bend_color_offsets: np.ndarray
+    bend_block_offsets: np.ndarray
+    bend_block_color_offsets: np.ndarray
     gravity: np.ndarray
     drag: float
     damping_time: float
@@ -138,16 +176,77 @@ def _greedy_colors(elements: np.ndarray, particle_count: int) -> np.ndarray:
     return colors
 
 
-def color_elements(elements: np.ndarray, particle_count: int) -> tuple[np.ndarray, np.ndarray]:
-    """Return (order, offsets): `elements[order]` is sorted by colour, colour c spans
-    offsets[c]:offsets[c+1], and no two elements of one colour share a particle."""
+def color_blocks(elements: np.ndarray, particle_count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Colour layout of elements (E, k), in the format of `block_elements`: the elements are
+    coloured greedily in input order (no two elements of one colour share a particle) and each
+    colour is cut into blocks of COLOR_BLOCK_SIZE elements, which run in parallel."""
     if len(elements) == 0:
-        return np.zeros(0, np.int64), np.zeros(1, np.int64)
+        return np.zeros(0, np.int64), np.zeros(1, np.int64), np.zeros(1, np.int64)
     colors = _greedy_colors(np.ascontiguousarray(elements, dtype=np.int64), particle_count)
     order = np.argsort(colors, kind="stable")
-    offsets = np.zeros(colors.max() + 2, np.int64)
-    np.add.at(offsets, colors + 1, 1)
-    return order, np.cumsum(offsets)
+    counts = np.bincount(colors)
+    block_offsets, color_offsets = [0], [0]
+    for count in counts:
+        start = block_offsets[-1]
+        block_offsets.extend(
+            start + np.minimum(np.arange(COLOR_BLOCK_SIZE, count + COLOR_BLOCK_SIZE, COLOR_BLOCK_SIZE), count)
+        )
+        color_offsets.append(len(block_offsets) - 1)
+    return order, np.asarray(block_offsets, np.int64), np.asarray(color_offsets, np.int64)
+
+
+def particle_strips(rest_q: np.ndarray) -> np.ndarray:
+    """Strip index of every particle, shape (V,), int64: the particles sorted along the longest
+    side of the rest shape's bounding box (ties in index order, so a grid's strips are runs of
+    whole rows when the sides are equal: the last of the longest axes is taken), cut into
+    round(sqrt(V) / BLOCK_STRIP_ROWS) strips of equal count."""
+    n = len(rest_q)
+    extent = np.ptp(rest_q, axis=0) if n else np.zeros(3)
+    axis = 2 - int(np.argmax(extent[::-1]))
+    strips = max(1, round(np.sqrt(n) / BLOCK_STRIP_ROWS))
+    order = np.argsort(rest_q[:, axis], kind="stable")
+    out = np.empty(n, np.int64)
+    out[order] = np.arange(n) * strips // max(n, 1)
+    return out
+
+
+def block_elements(elements: np.ndarray, strips: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Block layout of elements (E, k) over particles in strips (V,) (see the module docstring).
+
+    An element belongs to the block (lowest strip, highest strip) of its particles. Blocks are
+    coloured greedily in that order (a block takes the lowest colour none of its particles has
+    yet); within a block the elements keep their input order.
+
+    Returns (order, block_offsets, block_color_offsets): `elements[order]` is the new layout,
+    block b spans block_offsets[b]:block_offsets[b+1] of it and colour c the blocks
+    block_color_offsets[c]:block_color_offsets[c+1].
+    """
+    if len(elements) == 0:
+        return np.zeros(0, np.int64), np.zeros(1, np.int64), np.zeros(1, np.int64)
+    elements = np.ascontiguousarray(elements, dtype=np.int64)
+    element_strips = strips[elements]
+    keys = np.stack([element_strips.min(axis=1), element_strips.max(axis=1)], axis=1)
+    block_keys, block_of = np.unique(keys, axis=0, return_inverse=True)
+    block_of = block_of.reshape(-1)
+    used = np.zeros((len(strips), BLOCK_COLORS_MAX), bool)
+    block_color = np.empty(len(block_keys), np.int64)
+    by_block = np.argsort(block_of, kind="stable")
+    starts = np.searchsorted(block_of[by_block], np.arange(len(block_keys) + 1))
+    for b in range(len(block_keys)):
+        particles = np.unique(elements[by_block[starts[b] : starts[b + 1]]])
+        free = np.flatnonzero(~used[particles].any(axis=0))
+        if len(free) == 0:
+            raise ValueError(f"more than {BLOCK_COLORS_MAX} block colours needed")
+        block_color[b] = free[0]
+        used[particles, free[0]] = True
+    # Blocks in (colour, key) order; elements by block, then in input order.
+    block_rank = np.empty(len(block_keys), np.int64)
+    block_rank[np.lexsort((np.arange(len(block_keys)), block_color))] = np.arange(len(block_keys))
+    rank_of = block_rank[block_of]
+    order = np.argsort(rank_of, kind="stable")
+    block_offsets = np.searchsorted(rank_of[order], np.arange(len(block_keys) + 1)).astype(np.int64)
+    color_offsets = np.searchsorted(np.sort(block_color), np.arange(block_color.max() + 2)).astype(np.int64)
+    return order, block_offsets, color_offsets
 
 
 @njit(cache=True)
@@ -184,19 +283,17 @@ def build_model(
     stretch_modulus = e if topology.shear_in_stretch else e - g
     springs = np.concatenate([topology.stretch_indices, topology.shear_indices])
     k = np.concatenate([topology.stretch_weight * stretch_modulus, topology.shear_weight * g])
-    order, spring_offsets = color_elements(springs, n)
+    order, spring_blocks, spring_block_colors = color_blocks(springs, n)
     springs, k = springs[order], k[order]
     rest = np.linalg.norm(q[springs[:, 1]] - q[springs[:, 0]], axis=1)
 
     bsprings = topology.bend_spring_indices
     h = topology.bend_spring_half_length
     kb = 9.0 * material.bend_stiffness / (h**4 * BEND_REFERENCE_CURVATURE**2)
-    border, bend_spring_offsets = color_elements(bsprings, n)
-    bsprings, kb = bsprings[border], kb[border]
     brest = np.linalg.norm(q[bsprings[:, 1]] - q[bsprings[:, 0]], axis=1)
 
     quads = topology.bend_indices
-    qorder, bend_offsets = color_elements(quads, n)
+    qorder, bend_blocks, bend_block_colors = block_elements(quads, particle_strips(q))
     quads = quads[qorder]
     kq = material.bend_stiffness * topology.bend_weight[qorder]
 
@@ -210,16 +307,17 @@ def build_model(
         spring_rest_length=rest.astype(dtype),
         spring_stiffness=k.astype(dtype),
         spring_damping=(material.internal_damping * k).astype(dtype),
-        spring_color_offsets=spring_offsets,
+        spring_block_offsets=spring_blocks,
+        spring_block_color_offsets=spring_block_colors,
         bend_spring_indices=np.ascontiguousarray(bsprings, np.int32),
         bend_spring_rest_length=brest.astype(dtype),
         bend_spring_stiffness=kb.astype(dtype),
         bend_spring_damping=(material.internal_damping * kb).astype(dtype),
-        bend_spring_color_offsets=bend_spring_offsets,
         bend_indices=np.ascontiguousarray(quads, np.int32),
         bend_rest_angle=_rest_angles(q, quads).astype(dtype),
         bend_stiffness=kq.astype(dtype),
-        bend_color_offsets=bend_offsets,
+        bend_block_offsets=bend_blocks,
+        bend_block_color_offsets=bend_block_colors,
         gravity=np.asarray(gravity, np.float64),
         drag=float(material.damping),
         damping_time=float(material.internal_damping),

@@ -23,6 +23,8 @@ class Solver:
         self._normals = np.zeros((model.particle_count, 3), model.dtype)
         self._touched = np.zeros(model.particle_count, np.uint8)
         self._gravity = model.gravity.reshape(1, 3).astype(model.dtype)
+        # Unsigned copies of index arrays: Numba checks every signed index for wraparound.
+        self._tri_indices = model.tri_indices.astype(np.uint32)
         # Off until the simulation turns it on (`Simulation` sets it from the scene).
         self.self_collision = SelfCollision(model, enabled=False)
 

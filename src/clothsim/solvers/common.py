@@ -8,12 +8,26 @@ from numba import njit, prange
 
 from clothsim.constraints import EPSILON_LENGTH
 
-__all__ = ["vertex_normals", "integrate_velocity", "predict_positions", "velocities_from_positions"]
+__all__ = [
+    "accumulate_vertex_normals",
+    "vertex_normals",
+    "integrate_and_predict",
+    "velocities_from_positions",
+    "FUSED_MULTIPLY_ADD",
+]
+
+FUSED_MULTIPLY_ADD = {"contract"}
+"""Numba fastmath flags of the solver kernels: only the contraction of a * b + c into one fused
+multiply-add (one rounding instead of two). No reassociation, no approximate functions, NaN and
+infinity kept; the kernels run 10-20 per cent faster and stay deterministic on a given machine."""
 
 
-@njit(cache=True)
-def vertex_normals(q, tri_indices, normals):
-    """Area-weighted vertex normals (unit length; zero for a vertex with degenerate triangles)."""
+@njit(cache=True, fastmath=FUSED_MULTIPLY_ADD)
+def accumulate_vertex_normals(q, tri_indices, normals):
+    """Unnormalised vertex normals into normals (V, 3): at each vertex, the sum of the cross
+    products (b - a) x (c - a) of its triangles (twice the area-weighted normal); q (V, 3) [m],
+    tri_indices (T, 3). Serial: a scatter over the triangles costs a few nanoseconds per
+    triangle, less than a parallel launch on a cloth of a few thousand particles."""
     normals[:] = 0.0
     for t in range(tri_indices.shape[0]):
         a, b, c = tri_indices[t, 0], tri_indices[t, 1], tri_indices[t, 2]
@@ -22,50 +36,70 @@ def vertex_normals(q, tri_indices, normals):
         nx = e1y * e2z - e1z * e2y
         ny = e1z * e2x - e1x * e2z
         nz = e1x * e2y - e1y * e2x
-        for v in (a, b, c):
-            normals[v, 0] += nx
-            normals[v, 1] += ny
-            normals[v, 2] += nz
+        normals[a, 0] += nx
+        normals[a, 1] += ny
+        normals[a, 2] += nz
+        normals[b, 0] += nx
+        normals[b, 1] += ny
+        normals[b, 2] += nz
+        normals[c, 0] += nx
+        normals[c, 1] += ny
+        normals[c, 2] += nz
+
+
+@njit(cache=True)
+def vertex_normals(q, tri_indices, normals):
+    """Area-weighted unit vertex normals into normals (V, 3) (zero for a vertex whose triangles
+    are all degenerate); q (V, 3) [m], tri_indices (T, 3)."""
+    accumulate_vertex_normals(q, tri_indices, normals)
+    one = normals.dtype.type(1.0)
     for i in range(normals.shape[0]):
         length = math.sqrt(normals[i, 0] ** 2 + normals[i, 1] ** 2 + normals[i, 2] ** 2)
         if length > EPSILON_LENGTH**2:
-            normals[i, 0] /= length
-            normals[i, 1] /= length
-            normals[i, 2] /= length
+            inv = one / length
+            normals[i, 0] *= inv
+            normals[i, 1] *= inv
+            normals[i, 2] *= inv
 
 
-@njit(cache=True, parallel=True)
-def integrate_velocity(qd, accel, inv_mass, normals, drag, dt, qd_out):
-    """qd_out = qd + dt * accel, then air drag on the normal component: v_n *= exp(-drag dt).
+@njit(cache=True, parallel=True, fastmath=FUSED_MULTIPLY_ADD)
+def integrate_and_predict(q, qd, accel, inv_mass, normals, drag, dt, q_out, qd_out):
+    """Semi-implicit Euler prediction: qd_out = qd + dt * accel with air drag on the component
+    along the vertex normal (v_n *= exp(-drag dt), unconditionally stable), then
+    q_out = q + dt * qd_out.
 
-    accel is (1, 3) (gravity only) or (V, 3) (per particle). The exponential makes the drag
-    unconditionally stable.
-    Pinned particles (inv_mass 0) are kinematic: they keep their velocity (zero for a fixed pin,
-    the path's for an animated one, see clothsim.pins).
+    accel [m/s^2] is (1, 3) (gravity only) or (V, 3) (per particle); normals (V, 3), of any
+    length (`accumulate_vertex_normals`), are read only when drag > 0 [1/s]. Pinned particles
+    (inv_mass 0) are kinematic: they keep their velocity (zero for a fixed pin, the path's for an
+    animated one, see clothsim.pins).
     """
-    keep = 1.0 - math.exp(-drag * dt)
+    real = q.dtype.type
+    dt_r = real(dt)
+    keep = real(1.0 - math.exp(-drag * dt))
     per_particle = accel.shape[0] == qd.shape[0] and qd.shape[0] > 1
     for i in prange(qd.shape[0]):
-        if inv_mass[i] == 0.0:
-            qd_out[i, 0] = qd[i, 0]
-            qd_out[i, 1] = qd[i, 1]
-            qd_out[i, 2] = qd[i, 2]
-            continue
-        for k in range(3):
-            a = accel[i, k] if per_particle else accel[0, k]
-            qd_out[i, k] = qd[i, k] + dt * a
-        if drag > 0.0:
-            vn = qd_out[i, 0] * normals[i, 0] + qd_out[i, 1] * normals[i, 1] + qd_out[i, 2] * normals[i, 2]
-            for k in range(3):
-                qd_out[i, k] -= keep * vn * normals[i, k]
-
-
-@njit(cache=True, parallel=True)
-def predict_positions(q, qd, dt, q_out):
-    """q_out = q + dt * qd (the position half of semi-implicit Euler)."""
-    for i in prange(q.shape[0]):
-        for k in range(3):
-            q_out[i, k] = q[i, k] + dt * qd[i, k]
+        v0, v1, v2 = qd[i, 0], qd[i, 1], qd[i, 2]
+        if inv_mass[i] != 0.0:
+            if per_particle:
+                v0 += dt_r * accel[i, 0]
+                v1 += dt_r * accel[i, 1]
+                v2 += dt_r * accel[i, 2]
+            else:
+                v0 += dt_r * accel[0, 0]
+                v1 += dt_r * accel[0, 1]
+                v2 += dt_r * accel[0, 2]
+            if drag > 0.0:
+                n0, n1, n2 = normals[i, 0], normals[i, 1], normals[i, 2]
+                nn = n0 * n0 + n1 * n1 + n2 * n2
+                if nn > EPSILON_LENGTH**4:
+                    vn = keep * (v0 * n0 + v1 * n1 + v2 * n2) / nn
+                    v0 -= vn * n0
+                    v1 -= vn * n1
+                    v2 -= vn * n2
+        qd_out[i, 0], qd_out[i, 1], qd_out[i, 2] = v0, v1, v2
+        q_out[i, 0] = q[i, 0] + dt_r * v0
+        q_out[i, 1] = q[i, 1] + dt_r * v1
+        q_out[i, 2] = q[i, 2] + dt_r * v2
 
 
 @njit(cache=True, parallel=True)
@@ -73,7 +107,7 @@ def velocities_from_positions(q_prev, q, inv_mass, dt, qd_out):
     """qd_out = (q - q_prev) / dt (position-based velocity update). A pinned particle moved only
     by its own kinematic velocity, so this gives it back (zero for a fixed pin); inv_mass is
     not needed."""
-    inv_dt = 1.0 / dt
+    inv_dt = q.dtype.type(1.0 / dt)
     for i in prange(q.shape[0]):
         for k in range(3):
             qd_out[i, k] = (q[i, k] - q_prev[i, k]) * inv_dt

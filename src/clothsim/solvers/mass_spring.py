@@ -18,45 +18,106 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from clothsim.constraints import EPSILON_LENGTH
+from clothsim.constraints import spring_force
 from clothsim.contact import detect_contacts, resolve_contacts
 from clothsim.self_collision import prevent_self_crossing, solve_self_contacts
 from clothsim.solvers.base import Solver
-from clothsim.solvers.common import integrate_velocity, predict_positions, vertex_normals
+from clothsim.solvers.common import FUSED_MULTIPLY_ADD, accumulate_vertex_normals, integrate_and_predict
 
-__all__ = ["MassSpringSolver", "MASS_SPRING_STABILITY_SAFETY"]
+__all__ = ["MassSpringSolver", "MASS_SPRING_STABILITY_SAFETY", "spring_adjacency"]
 
 MASS_SPRING_STABILITY_SAFETY = 0.8
 """Fraction of the explicit stability limit used by the default substep (1 = on the limit)."""
 
+PARTICLE_CHUNK = 256
+"""Particles per parallel work item of the force stage."""
+
+
+@njit(cache=True, error_model="numpy", fastmath=FUSED_MULTIPLY_ADD)
+def particle_accelerations(
+    q, qd, inv_mass, gravity, adjacency_offsets, adjacency, rest, stiffness, damping, accel, start, end
+):
+    """`spring_accelerations` for the particles start:end."""
+    zero = q.dtype.type(0.0)
+    for i in range(start, end):
+        f0, f1, f2 = zero, zero, zero
+        xi = (q[i, 0], q[i, 1], q[i, 2])
+        vi = (qd[i, 0], qd[i, 1], qd[i, 2])
+        for k in range(adjacency_offsets[i], adjacency_offsets[i + 1]):
+            j = adjacency[k]
+            ok, f, d = spring_force(
+                xi,
+                (q[j, 0], q[j, 1], q[j, 2]),
+                vi,
+                (qd[j, 0], qd[j, 1], qd[j, 2]),
+                rest[k],
+                stiffness[k],
+                damping[k],
+            )
+            if ok:
+                f0 += f * d[0]
+                f1 += f * d[1]
+                f2 += f * d[2]
+        w = inv_mass[i]
+        accel[i, 0] = f0 * w + gravity[0, 0]
+        accel[i, 1] = f1 * w + gravity[0, 1]
+        accel[i, 2] = f2 * w + gravity[0, 2]
+
 
 @njit(cache=True, parallel=True)
-def accumulate_spring_forces(q, qd, indices, rest, stiffness, damping, offsets, force):
-    """Add the spring-damper forces [N] of every spring to force (V, 3), one colour at a time."""
-    for color in range(offsets.shape[0] - 1):
-        for s in prange(offsets[color], offsets[color + 1]):
-            i, j = indices[s, 0], indices[s, 1]
-            dx, dy, dz = q[j, 0] - q[i, 0], q[j, 1] - q[i, 1], q[j, 2] - q[i, 2]
-            length = math.sqrt(dx * dx + dy * dy + dz * dz)
-            if length < EPSILON_LENGTH:
-                continue
-            nx, ny, nz = dx / length, dy / length, dz / length
-            closing = nx * (qd[j, 0] - qd[i, 0]) + ny * (qd[j, 1] - qd[i, 1]) + nz * (qd[j, 2] - qd[i, 2])
-            f = stiffness[s] * (length - rest[s]) + damping[s] * closing
-            force[i, 0] += f * nx
-            force[i, 1] += f * ny
-            force[i, 2] += f * nz
-            force[j, 0] -= f * nx
-            force[j, 1] -= f * ny
-            force[j, 2] -= f * nz
+def spring_accelerations(
+    q, qd, inv_mass, gravity, adjacency_offsets, adjacency, rest, stiffness, damping, accel
+):
+    """accel = (sum of the spring-damper forces on the particle) / m + g [m/s^2], (V, 3).
+
+    Each particle gathers its own springs (`spring_adjacency`): spring k of particle i joins it to
+    adjacency[k] with rest length rest[k] [m], stiffness [N/m] and damping [N s/m]. Every spring
+    is evaluated once from each end, so the particles run in parallel (in chunks of
+    PARTICLE_CHUNK) without colours or atomics, in a fixed order, and the two ends get exactly
+    opposite forces (`spring_force` is odd in the difference vectors).
+    """
+    n = q.shape[0]
+    for chunk in prange((n + PARTICLE_CHUNK - 1) // PARTICLE_CHUNK):
+        particle_accelerations(
+            q,
+            qd,
+            inv_mass,
+            gravity,
+            adjacency_offsets,
+            adjacency,
+            rest,
+            stiffness,
+            damping,
+            accel,
+            chunk * PARTICLE_CHUNK,
+            min(n, (chunk + 1) * PARTICLE_CHUNK),
+        )
 
 
-@njit(cache=True, parallel=True)
-def forces_to_accelerations(force, inv_mass, gravity, accel):
-    """accel = force / m + g [m/s^2]."""
-    for i in prange(force.shape[0]):
-        for k in range(3):
-            accel[i, k] = force[i, k] * inv_mass[i] + gravity[0, k]
+def spring_adjacency(particle_count: int, spring_sets) -> tuple[np.ndarray, ...]:
+    """Per-particle spring lists for `spring_accelerations`.
+
+    spring_sets: (indices (S, 2), rest (S,), stiffness (S,), damping (S,)) tuples. Returns
+    (offsets (V+1,) int64, other end (K,) uint32, rest, stiffness, damping (K,)) with K twice the
+    number of springs; particle i's springs are offsets[i]:offsets[i+1], in input order.
+    """
+    ends, others, params = [], [], []
+    for indices, rest, stiffness, damping in spring_sets:
+        ends.append(np.concatenate([indices[:, 0], indices[:, 1]]))
+        others.append(np.concatenate([indices[:, 1], indices[:, 0]]))
+        params.append(np.stack([np.tile(rest, 2), np.tile(stiffness, 2), np.tile(damping, 2)], axis=1))
+    end = np.concatenate(ends)
+    order = np.argsort(end, kind="stable")
+    offsets = np.searchsorted(end[order], np.arange(particle_count + 1)).astype(np.int64)
+    values = np.concatenate(params)[order]
+    dtype = spring_sets[0][1].dtype
+    return (
+        offsets,
+        np.concatenate(others)[order].astype(np.uint32),
+        np.ascontiguousarray(values[:, 0], dtype),
+        np.ascontiguousarray(values[:, 1], dtype),
+        np.ascontiguousarray(values[:, 2], dtype),
+    )
 
 
 @njit(cache=True)
@@ -67,23 +128,17 @@ def mass_spring_substep(
     qd_out,
     normals,
     touched,
-    force,
     accel,
     inv_mass,
     tri_indices,
     gravity,
     drag,
     thickness,
-    spring_indices,
-    spring_rest,
-    spring_stiffness,
-    spring_damping,
-    spring_offsets,
-    bend_indices,
-    bend_rest,
-    bend_stiffness,
-    bend_damping,
-    bend_offsets,
+    adjacency_offsets,
+    adjacency,
+    adjacency_rest,
+    adjacency_stiffness,
+    adjacency_damping,
     colliders,
     contact_particle,
     contact_collider,
@@ -92,18 +147,21 @@ def mass_spring_substep(
     dt,
 ):
     """One semi-implicit Euler substep from (q, qd) to (q_out, qd_out)."""
-    force[:] = 0.0
-    accumulate_spring_forces(
-        q, qd, spring_indices, spring_rest, spring_stiffness, spring_damping, spring_offsets, force
+    spring_accelerations(
+        q,
+        qd,
+        inv_mass,
+        gravity,
+        adjacency_offsets,
+        adjacency,
+        adjacency_rest,
+        adjacency_stiffness,
+        adjacency_damping,
+        accel,
     )
-    accumulate_spring_forces(
-        q, qd, bend_indices, bend_rest, bend_stiffness, bend_damping, bend_offsets, force
-    )
-    forces_to_accelerations(force, inv_mass, gravity, accel)
     if drag > 0.0:
-        vertex_normals(q, tri_indices, normals)
-    integrate_velocity(qd, accel, inv_mass, normals, drag, dt, qd_out)
-    predict_positions(q, qd_out, dt, q_out)
+        accumulate_vertex_normals(q, tri_indices, normals)
+    integrate_and_predict(q, qd, accel, inv_mass, normals, drag, dt, q_out, qd_out)
     detect_contacts(
         colliders,
         q,
@@ -129,10 +187,11 @@ def mass_spring_substep(
     if lists_ok:
         prevent_self_crossing(q, q_out, inv_mass, touched, self_collision)
     # The contact response is an impulse: the velocity of a moved particle is its displacement / dt.
+    inv_dt = q.dtype.type(1.0 / dt)
     for i in range(q.shape[0]):
         if touched[i]:
             for k in range(3):
-                qd_out[i, k] = (q_out[i, k] - q[i, k]) / dt
+                qd_out[i, k] = (q_out[i, k] - q[i, k]) * inv_dt
 
 
 def stable_time_step(model) -> float:
@@ -165,8 +224,24 @@ class MassSpringSolver(Solver):
 
     def __init__(self, model):
         super().__init__(model)
-        self._force = np.zeros((model.particle_count, 3), model.dtype)
         self._accel = np.zeros((model.particle_count, 3), model.dtype)
+        self._adjacency = spring_adjacency(
+            model.particle_count,
+            [
+                (
+                    model.spring_indices,
+                    model.spring_rest_length,
+                    model.spring_stiffness,
+                    model.spring_damping,
+                ),
+                (
+                    model.bend_spring_indices,
+                    model.bend_spring_rest_length,
+                    model.bend_spring_stiffness,
+                    model.bend_spring_damping,
+                ),
+            ],
+        )
 
     def default_substeps(self, model, frame_dt: float) -> int:
         dt = MASS_SPRING_STABILITY_SAFETY * stable_time_step(model)
@@ -180,23 +255,13 @@ class MassSpringSolver(Solver):
             state_out.particle_qd,
             self._normals,
             self._touched,
-            self._force,
             self._accel,
             model.particle_inv_mass,
-            model.tri_indices,
+            self._tri_indices,
             self._gravity,
             model.drag,
             model.thickness,
-            model.spring_indices,
-            model.spring_rest_length,
-            model.spring_stiffness,
-            model.spring_damping,
-            model.spring_color_offsets,
-            model.bend_spring_indices,
-            model.bend_spring_rest_length,
-            model.bend_spring_stiffness,
-            model.bend_spring_damping,
-            model.bend_spring_color_offsets,
+            *self._adjacency,
             contacts.colliders.arrays,
             contacts.contact_particle,
             contacts.contact_collider,

@@ -2,84 +2,211 @@
 
 Macklin, Mueller & Chentanez 2016, "XPBD: position-based simulation of compliant constrained
 dynamics"; Macklin, Storey, Lu, Terdiman, Chentanez, Jeschke & Mueller 2019, "Small steps in
-physics simulation": many substeps of one constraint iteration each, which converges faster than
-many iterations of one step and makes the stiffness independent of the iteration count.
+physics simulation": many short substeps with few constraint iterations each, which converges
+faster than many iterations of one step.
 
-A substep: predict -> detect contacts -> solve stretch -> solve bending -> self-contact ->
-resolve contacts -> self-crossing failsafe -> update velocities (`clothsim.self_collision`).
-Constraints are solved Gauss-Seidel, one colour at a time, each colour in parallel (no two
-constraints of a colour share a particle), so the result is deterministic.
+A substep: predict -> detect contacts -> stretch and shear sweeps -> bending (every
+XPBD_BENDING_INTERVAL substeps) -> self-contact -> resolve contacts -> self-crossing failsafe ->
+update velocities (`clothsim.self_collision`). Constraints are solved Gauss-Seidel in the model's
+block layout (`clothsim.model`): blocks of one colour share no particle and run in parallel, each
+in a fixed order, so the result is deterministic and does not depend on the number of threads.
+
+Why the defaults. For every preset the cloth is far stiffer than one Gauss-Seidel sweep can
+resolve (alpha~ = 1 / (k dt^2) is ~1e-3 of the inverse masses), so the stretch that remains is
+the sweeps' non-convergence, not the material's compliance: after the impact on the sphere the
+cloth's outer part keeps falling while the sweeps propagate the stop inwards a few springs per
+sweep, the stretch peaks (50 % at 600 substeps/s, one sweep) and static friction then holds what
+is left of it on the sphere. Spring strain on the lecture's scene at 64x64 after 2 s, cotton
+(99th percentile, maximum): 20 substeps per frame and one sweep 9.4 %, 13.7 %; 30 and two sweeps
+(the default) 3.4 %, 6.8 %; 40 and two 2.4 %, 6.4 %; silk, denim and leather at the default
+3.8-3.9 %, 7.3-7.5 %. A second sweep costs far less than more substeps (no prediction, bending or
+contact) and does about as much; bending, the dearest stage, is soft (at 64x64 its alpha~
+exceeds grad C^T M^-1 grad C ten times for leather and two hundred times for silk: the compliant
+limit of eq. 18) and is solved every second substep for two, with no measurable change (3.36 %,
+7.4 % when solved every substep).
 """
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
 from numba import njit, prange
 
 from clothsim.constraints import (
-    EPSILON_LENGTH,
-    dihedral_angle,
-    dihedral_angle_gradient,
+    dihedral_angle_and_gradient,
     dot3,
-    wrap_angle,
+    sub3,
     xpbd_delta_lambda,
+    xpbd_distance_step,
 )
 from clothsim.contact import detect_contacts, resolve_contacts
 from clothsim.self_collision import prevent_self_crossing, solve_self_contacts
 from clothsim.solvers.base import Solver
 from clothsim.solvers.common import (
-    integrate_velocity,
-    predict_positions,
+    FUSED_MULTIPLY_ADD,
+    accumulate_vertex_normals,
+    integrate_and_predict,
     velocities_from_positions,
-    vertex_normals,
 )
 
-__all__ = ["XPBDSolver", "XPBD_SUBSTEP_RATE"]
+__all__ = [
+    "XPBDSolver",
+    "XPBD_SUBSTEP_RATE",
+    "XPBD_STRETCH_ITERATIONS",
+    "XPBD_BENDING_INTERVAL",
+    "BLOCK_LANES",
+    "PARALLEL_MIN_DISTANCE",
+    "PARALLEL_MIN_BENDING",
+]
 
-XPBD_SUBSTEP_RATE = 600.0
-"""Default substeps per simulated second [1/s] (20 per frame at 30 fps). Measured on the lecture's
-scene at 64x64 (cotton): mean spring strain 0.7 %, 99th percentile 9 %, at the sphere's top where
-friction holds the cloth; more substeps lower it (40 per frame: 99th percentile 4 %)."""
+XPBD_SUBSTEP_RATE = 900.0
+"""Default substeps per simulated second [1/s] (30 per frame at 30 fps): with the default sweeps
+every preset at 64x64 keeps its stretch on the lecture's scene within a few per cent (99th
+percentile 3.4-3.9 %, maximum 6.8-7.5 % after 2 s; see the module docstring)."""
+
+XPBD_STRETCH_ITERATIONS = 2
+"""Gauss-Seidel sweeps over the stretch and shear constraints per substep."""
+
+XPBD_BENDING_INTERVAL = 2
+"""Substeps per solve of the dihedral bending constraints (see `solve_bending_constraints`)."""
+
+BLOCK_LANES = 4
+"""Blocks of one colour that one thread works through together, element by element (see
+`distance_blocks`)."""
+
+PARALLEL_MIN_DISTANCE = 4096
+"""A colour with fewer distance constraints runs on the calling thread: its work (~10 ns per
+constraint) would not pay for a parallel launch (~10 us on two threads, more on a busy machine)."""
+
+PARALLEL_MIN_BENDING = 1024
+"""The same for dihedral constraints (~40 ns each)."""
+"""Blocks of one colour that one thread works through together, element by element (see
+`distance_blocks`)."""
 
 
-@njit(cache=True, parallel=True)
-def solve_distance_constraints(q, q_prev, inv_mass, indices, rest, stiffness, damping_time, offsets, dt):
-    """One Gauss-Seidel pass over distance constraints C = |x_j - x_i| - rest, compliance 1/k."""
-    gamma = damping_time / dt  # alpha~ beta~ / dt with beta = damping_time * k
-    for color in range(offsets.shape[0] - 1):
-        for s in prange(offsets[color], offsets[color + 1]):
+@njit(cache=True, error_model="numpy", fastmath=FUSED_MULTIPLY_ADD)
+def distance_blocks(
+    q, q_prev, inv_mass, indices, rest, stiffness, lambdas, gamma, inv_dt2, first, offsets, b0, b1
+):
+    """Gauss-Seidel over the distance constraints of blocks b0:b1 of one colour, each block in
+    its stored order: gather, `xpbd_distance_step`, scatter. gamma and inv_dt2 = 1 / dt^2 are in
+    the positions' dtype; first: the substep's first sweep, where the multipliers start from zero.
+
+    The blocks share no particle, so their elements are interleaved (element n of every block,
+    then element n + 1, ...): the result is that of one block after the other, and the processor
+    overlaps the independent projections instead of waiting on each one's result.
+    """
+    zero = q.dtype.type(0.0)
+    longest = 0
+    for b in range(b0, b1):
+        longest = max(longest, offsets[b + 1] - offsets[b])
+    for n in range(longest):
+        for b in range(b0, b1):
+            s = offsets[b] + n
+            if s >= offsets[b + 1]:
+                continue
             i, j = indices[s, 0], indices[s, 1]
             wi, wj = inv_mass[i], inv_mass[j]
-            w = wi + wj
             k = stiffness[s]
-            if w == 0.0 or k <= 0.0:
+            if wi + wj == 0.0 or k <= 0.0:
                 continue
-            dx, dy, dz = q[j, 0] - q[i, 0], q[j, 1] - q[i, 1], q[j, 2] - q[i, 2]
-            length = math.sqrt(dx * dx + dy * dy + dz * dz)
-            if length < EPSILON_LENGTH:
+            xi = (q[i, 0], q[i, 1], q[i, 2])
+            xj = (q[j, 0], q[j, 1], q[j, 2])
+            vi = sub3(xi, (q_prev[i, 0], q_prev[i, 1], q_prev[i, 2]))
+            vj = sub3(xj, (q_prev[j, 0], q_prev[j, 1], q_prev[j, 2]))
+            lam = zero if first else lambdas[s]
+            ok, dl, f, d = xpbd_distance_step(xi, xj, vi, vj, wi + wj, rest[s], inv_dt2 / k, gamma, lam)
+            if not ok:
                 continue
-            nx, ny, nz = dx / length, dy / length, dz / length
-            c_dot_dt = (
-                nx * ((q[j, 0] - q_prev[j, 0]) - (q[i, 0] - q_prev[i, 0]))
-                + ny * ((q[j, 1] - q_prev[j, 1]) - (q[i, 1] - q_prev[i, 1]))
-                + nz * ((q[j, 2] - q_prev[j, 2]) - (q[i, 2] - q_prev[i, 2]))
-            )
-            dl = xpbd_delta_lambda(length - rest[s], w, 1.0 / (k * dt * dt), gamma, c_dot_dt)
-            q[i, 0] -= wi * dl * nx
-            q[i, 1] -= wi * dl * ny
-            q[i, 2] -= wi * dl * nz
-            q[j, 0] += wj * dl * nx
-            q[j, 1] += wj * dl * ny
-            q[j, 2] += wj * dl * nz
+            lambdas[s] = lam + dl
+            q[i, 0] -= wi * f * d[0]
+            q[i, 1] -= wi * f * d[1]
+            q[i, 2] -= wi * f * d[2]
+            q[j, 0] += wj * f * d[0]
+            q[j, 1] += wj * f * d[1]
+            q[j, 2] += wj * f * d[2]
 
 
 @njit(cache=True, parallel=True)
-def solve_bending_constraints(q, q_prev, inv_mass, indices, rest_angle, stiffness, damping_time, offsets, dt):
-    """One Gauss-Seidel pass over dihedral constraints C = theta - theta0, compliance 1/k."""
-    gamma = damping_time / dt
-    for color in range(offsets.shape[0] - 1):
-        for e in prange(offsets[color], offsets[color + 1]):
+def solve_distance_constraints(
+    q,
+    q_prev,
+    inv_mass,
+    indices,
+    rest,
+    stiffness,
+    lambdas,
+    damping_time,
+    block_offsets,
+    block_color_offsets,
+    iterations,
+    dt,
+):
+    """Gauss-Seidel sweeps over distance constraints C = |x_j - x_i| - rest with compliance 1/k,
+    in place on q (V, 3); the XPBD multipliers accumulate over the sweeps in lambdas (S,).
+
+    q_prev: positions at the start of the substep [m] (for the damping term); stiffness [N/m];
+    damping_time [s]; blocks as in `clothsim.model.block_elements` (the blocks of one colour
+    share no particle; groups of BLOCK_LANES of them run in parallel); dt [s].
+    """
+    real = q.dtype.type
+    gamma = real(damping_time / dt)  # alpha~ beta~ / dt with beta = damping_time * k
+    inv_dt2 = real(1.0 / (dt * dt))
+    for sweep in range(iterations):
+        for color in range(block_color_offsets.shape[0] - 1):
+            first, last = block_color_offsets[color], block_color_offsets[color + 1]
+            if block_offsets[last] - block_offsets[first] < PARALLEL_MIN_DISTANCE:
+                distance_blocks(
+                    q,
+                    q_prev,
+                    inv_mass,
+                    indices,
+                    rest,
+                    stiffness,
+                    lambdas,
+                    gamma,
+                    inv_dt2,
+                    sweep == 0,
+                    block_offsets,
+                    first,
+                    last,
+                )
+                continue
+            for group in prange((last - first + BLOCK_LANES - 1) // BLOCK_LANES):
+                b0 = first + group * BLOCK_LANES
+                distance_blocks(
+                    q,
+                    q_prev,
+                    inv_mass,
+                    indices,
+                    rest,
+                    stiffness,
+                    lambdas,
+                    gamma,
+                    inv_dt2,
+                    sweep == 0,
+                    block_offsets,
+                    b0,
+                    min(last, b0 + BLOCK_LANES),
+                )
+
+
+@njit(cache=True, error_model="numpy", fastmath=FUSED_MULTIPLY_ADD)
+def bending_blocks(
+    q, q_prev, inv_mass, indices, cos_rest, sin_rest, stiffness, gamma, inv_dt2, offsets, b0, b1
+):
+    """Gauss-Seidel over the dihedral constraints of blocks b0:b1 of one colour, interleaved as
+    in `distance_blocks`: gather, `dihedral_angle_and_gradient`, `xpbd_delta_lambda`, scatter."""
+    zero = q.dtype.type(0.0)
+    longest = 0
+    for b in range(b0, b1):
+        longest = max(longest, offsets[b + 1] - offsets[b])
+    for n in range(longest):
+        for b in range(b0, b1):
+            e = offsets[b] + n
+            if e >= offsets[b + 1]:
+                continue
             k = stiffness[e]
             if k <= 0.0:
                 continue
@@ -91,25 +218,87 @@ def solve_bending_constraints(q, q_prev, inv_mass, indices, rest_angle, stiffnes
             x1 = (q[i1, 0], q[i1, 1], q[i1, 2])
             x2 = (q[i2, 0], q[i2, 1], q[i2, 2])
             x3 = (q[i3, 0], q[i3, 1], q[i3, 2])
-            ok, g0, g1, g2, g3 = dihedral_angle_gradient(x0, x1, x2, x3)
+            ok, c, g0, g1, g2, g3 = dihedral_angle_and_gradient(x0, x1, x2, x3, cos_rest[e], sin_rest[e])
             if not ok:
                 continue
-            c = wrap_angle(dihedral_angle(x0, x1, x2, x3) - rest_angle[e])
             gwg = w0 * dot3(g0, g0) + w1 * dot3(g1, g1) + w2 * dot3(g2, g2) + w3 * dot3(g3, g3)
-            if gwg < EPSILON_LENGTH:
-                continue
             c_dot_dt = (
-                dot3(g0, (x0[0] - q_prev[i0, 0], x0[1] - q_prev[i0, 1], x0[2] - q_prev[i0, 2]))
-                + dot3(g1, (x1[0] - q_prev[i1, 0], x1[1] - q_prev[i1, 1], x1[2] - q_prev[i1, 2]))
-                + dot3(g2, (x2[0] - q_prev[i2, 0], x2[1] - q_prev[i2, 1], x2[2] - q_prev[i2, 2]))
-                + dot3(g3, (x3[0] - q_prev[i3, 0], x3[1] - q_prev[i3, 1], x3[2] - q_prev[i3, 2]))
+                dot3(g0, sub3(x0, (q_prev[i0, 0], q_prev[i0, 1], q_prev[i0, 2])))
+                + dot3(g1, sub3(x1, (q_prev[i1, 0], q_prev[i1, 1], q_prev[i1, 2])))
+                + dot3(g2, sub3(x2, (q_prev[i2, 0], q_prev[i2, 1], q_prev[i2, 2])))
+                + dot3(g3, sub3(x3, (q_prev[i3, 0], q_prev[i3, 1], q_prev[i3, 2])))
             )
-            dl = xpbd_delta_lambda(c, gwg, 1.0 / (k * dt * dt), gamma, c_dot_dt)
+            dl = xpbd_delta_lambda(c, gwg, inv_dt2 / k, gamma, c_dot_dt, zero)
             for d in range(3):
                 q[i0, d] += w0 * g0[d] * dl
                 q[i1, d] += w1 * g1[d] * dl
                 q[i2, d] += w2 * g2[d] * dl
                 q[i3, d] += w3 * g3[d] * dl
+
+
+@njit(cache=True, parallel=True)
+def solve_bending_constraints(
+    q,
+    q_prev,
+    inv_mass,
+    indices,
+    cos_rest,
+    sin_rest,
+    stiffness,
+    damping_time,
+    block_offsets,
+    block_color_offsets,
+    interval,
+    dt,
+):
+    """One Gauss-Seidel sweep over dihedral constraints C = theta - theta0 with compliance 1/k, in
+    place on q (V, 3), standing for `interval` substeps of length dt [s].
+
+    A multiple-time-step (impulse) scheme for a soft force (Tuckerman, Berne & Martyna 1992,
+    "Reversible multiple time scale molecular dynamics"): with alpha~ = compliance / (interval dt^2)
+    the compliant limit of eq. (18) moves the particles by -interval dt^2 M^-1 (k C + beta dC/dt)
+    grad C, so the velocity (displacement / dt) changes by the impulse of `interval` substeps;
+    gamma = alpha~ beta~ / dt with beta~ = interval dt^2 beta is damping_time / dt whatever the
+    interval. cos_rest, sin_rest: cos and sin of the rest angles theta0, (B,); stiffness k [N m];
+    the rest as in `solve_distance_constraints`.
+    """
+    real = q.dtype.type
+    gamma = real(damping_time / dt)
+    inv_dt2 = real(1.0 / (interval * dt * dt))
+    for color in range(block_color_offsets.shape[0] - 1):
+        first, last = block_color_offsets[color], block_color_offsets[color + 1]
+        if block_offsets[last] - block_offsets[first] < PARALLEL_MIN_BENDING:
+            bending_blocks(
+                q,
+                q_prev,
+                inv_mass,
+                indices,
+                cos_rest,
+                sin_rest,
+                stiffness,
+                gamma,
+                inv_dt2,
+                block_offsets,
+                first,
+                last,
+            )
+            continue
+        for group in prange((last - first + BLOCK_LANES - 1) // BLOCK_LANES):
+            b0 = first + group * BLOCK_LANES
+            bending_blocks(
+                q,
+                q_prev,
+                inv_mass,
+                indices,
+                cos_rest,
+                sin_rest,
+                stiffness,
+                gamma,
+                inv_dt2,
+                block_offsets,
+                b0,
+                min(last, b0 + BLOCK_LANES),
+            )
 
 
 @njit(cache=True)
@@ -129,11 +318,17 @@ def xpbd_substep(
     spring_indices,
     spring_rest,
     spring_stiffness,
-    spring_offsets,
+    spring_lambda,
+    spring_blocks,
+    spring_block_colors,
+    stretch_iterations,
     bend_indices,
-    bend_rest,
+    bend_cos_rest,
+    bend_sin_rest,
     bend_stiffness,
-    bend_offsets,
+    bend_blocks,
+    bend_block_colors,
+    bend_interval,
     colliders,
     contact_particle,
     contact_collider,
@@ -141,11 +336,11 @@ def xpbd_substep(
     self_collision,
     dt,
 ):
-    """One XPBD substep from (q, qd) to (q_out, qd_out)."""
+    """One XPBD substep from (q, qd) to (q_out, qd_out); the bending constraints are solved for
+    bend_interval substeps (0: not in this substep)."""
     if drag > 0.0:
-        vertex_normals(q, tri_indices, normals)
-    integrate_velocity(qd, gravity, inv_mass, normals, drag, dt, qd_out)
-    predict_positions(q, qd_out, dt, q_out)
+        accumulate_vertex_normals(q, tri_indices, normals)
+    integrate_and_predict(q, qd, gravity, inv_mass, normals, drag, dt, q_out, qd_out)
     detect_contacts(
         colliders,
         q,
@@ -162,13 +357,28 @@ def xpbd_substep(
         spring_indices,
         spring_rest,
         spring_stiffness,
+        spring_lambda,
         damping_time,
-        spring_offsets,
+        spring_blocks,
+        spring_block_colors,
+        stretch_iterations,
         dt,
     )
-    solve_bending_constraints(
-        q_out, q, inv_mass, bend_indices, bend_rest, bend_stiffness, damping_time, bend_offsets, dt
-    )
+    if bend_interval > 0:
+        solve_bending_constraints(
+            q_out,
+            q,
+            inv_mass,
+            bend_indices,
+            bend_cos_rest,
+            bend_sin_rest,
+            bend_stiffness,
+            damping_time,
+            bend_blocks,
+            bend_block_colors,
+            bend_interval,
+            dt,
+        )
     lists_ok = solve_self_contacts(q, q_out, inv_mass, touched, self_collision)
     resolve_contacts(
         colliders,
@@ -187,9 +397,32 @@ def xpbd_substep(
 
 
 class XPBDSolver(Solver):
-    """XPBD with small steps: stretch/shear distance constraints and dihedral bending."""
+    """XPBD with small steps: stretch/shear distance constraints and dihedral bending.
+
+    Attributes:
+        stretch_iterations: Gauss-Seidel sweeps over the distance constraints per substep.
+        bending_interval: the dihedral constraints are solved every this many substeps, for that
+            many (`solve_bending_constraints`), starting with the first.
+    """
 
     name = "xpbd"
+
+    def __init__(
+        self,
+        model,
+        *,
+        stretch_iterations: int = XPBD_STRETCH_ITERATIONS,
+        bending_interval: int = XPBD_BENDING_INTERVAL,
+    ):
+        super().__init__(model)
+        self.stretch_iterations = stretch_iterations
+        self.bending_interval = bending_interval
+        self._substep_count = 0
+        self._spring_indices = model.spring_indices.astype(np.uint32)
+        self._spring_lambda = np.zeros(model.spring_count, model.dtype)
+        self._bend_indices = model.bend_indices.astype(np.uint32)
+        self._bend_cos_rest = np.cos(model.bend_rest_angle).astype(model.dtype)
+        self._bend_sin_rest = np.sin(model.bend_rest_angle).astype(model.dtype)
 
     def default_substeps(self, model, frame_dt: float) -> int:
         return max(1, math.ceil(XPBD_SUBSTEP_RATE * frame_dt - 1e-9))
@@ -203,19 +436,25 @@ class XPBDSolver(Solver):
             self._normals,
             self._touched,
             model.particle_inv_mass,
-            model.tri_indices,
+            self._tri_indices,
             self._gravity,
             model.drag,
             model.damping_time,
             model.thickness,
-            model.spring_indices,
+            self._spring_indices,
             model.spring_rest_length,
             model.spring_stiffness,
-            model.spring_color_offsets,
-            model.bend_indices,
-            model.bend_rest_angle,
+            self._spring_lambda,
+            model.spring_block_offsets,
+            model.spring_block_color_offsets,
+            self.stretch_iterations,
+            self._bend_indices,
+            self._bend_cos_rest,
+            self._bend_sin_rest,
             model.bend_stiffness,
-            model.bend_color_offsets,
+            model.bend_block_offsets,
+            model.bend_block_color_offsets,
+            self.bending_interval if self._substep_count % self.bending_interval == 0 else 0,
             contacts.colliders.arrays,
             contacts.contact_particle,
             contacts.contact_collider,
@@ -225,3 +464,5 @@ class XPBDSolver(Solver):
         )
         if self.self_collision.needs_retry():  # the pair buffers were grown: run the substep again
             self.step(model, state_in, state_out, contacts, dt)
+            return
+        self._substep_count += 1

@@ -1,0 +1,334 @@
+"""The solver kernels against slow, obviously correct references.
+
+- The dihedral angle's analytic gradient against central finite differences.
+- One XPBD substep and one mass-spring substep of a small cloth touching a sphere, against plain
+  NumPy/Python re-implementations in float64: serial Gauss-Seidel in the model's stored order (the
+  order the block layout processes the constraints in: blocks of one colour share no particle, so
+  running them in parallel gives the same result as running them one after the other), and
+  Coulomb friction on the sphere. The kernels run once in float64 (they must agree to rounding of
+  order 1e-16 relative) and once in float32 (they must agree to float32 rounding).
+- The parallel kernels give bitwise the same result on one thread and on several.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+import pytest
+from conftest import small_scene
+
+import clothsim
+from clothsim.constraints import dihedral_angle, dihedral_angle_and_gradient
+from clothsim.scene import SolverName, SphereSpec
+
+RADIUS = 0.3
+FRICTION = 0.5
+FLOAT32_ULP = 2.0**-23
+
+
+# --------------------------------------------------------------------------------------------
+# Dihedral gradient
+
+
+def _random_hinges(rng, count):
+    """Well-conditioned random hinges: edge and wings of length ~1, no near-degenerate triangle
+    (area > 0.05) and no angle near +-pi (where the angle wraps and a difference quotient across
+    the cut is meaningless)."""
+    out = []
+    while len(out) < count:
+        x = rng.normal(size=(4, 3))
+        n1 = np.cross(x[1] - x[0], x[2] - x[0])
+        n2 = np.cross(x[3] - x[0], x[1] - x[0])
+        if min(np.linalg.norm(n1), np.linalg.norm(n2)) < 0.1:
+            continue
+        if abs(dihedral_angle(*map(tuple, x))) > 3.0:
+            continue
+        out.append(x)
+    return out
+
+
+def test_dihedral_angle_matches_the_angle_between_the_normals():
+    """|theta| is the angle between the two triangles' normals, and the sign is that of
+    (n1 x n2) . e (the convention of `clothsim.constraints`)."""
+    for x in _random_hinges(np.random.default_rng(1), 50):
+        e = x[1] - x[0]
+        n1 = np.cross(e, x[2] - x[0])
+        n2 = np.cross(x[3] - x[0], e)
+        cos = n1 @ n2 / (np.linalg.norm(n1) * np.linalg.norm(n2))
+        expected = math.copysign(math.acos(np.clip(cos, -1, 1)), np.cross(n1, n2) @ e)
+        # acos is ill-conditioned near 0 and pi: its error is eps / sin(theta) ~ 1e-16 / 1e-3.
+        assert dihedral_angle(*map(tuple, x)) == pytest.approx(expected, abs=1e-10)
+
+
+def test_dihedral_gradient_matches_central_differences():
+    """d theta / d x_k against (theta(x + h e) - theta(x - h e)) / 2h.
+
+    Central differences err by h^2 theta''' / 6 (~1e-12 for h = 1e-6 on a hinge of size ~1) plus
+    rounding eps |theta| / h (~1e-10): 1e-7 leaves a wide margin and still catches any wrong term
+    (a sign or a missing factor is an O(1) error)."""
+    h = 1e-6
+    for x in _random_hinges(np.random.default_rng(2), 100):
+        theta0 = dihedral_angle(*map(tuple, x))
+        ok, c, *grads = dihedral_angle_and_gradient(*map(tuple, x), 1.0, 0.0)
+        assert ok
+        assert c == pytest.approx(theta0, abs=1e-14)
+        for k in range(4):
+            for d in range(3):
+                xp, xm = x.copy(), x.copy()
+                xp[k, d] += h
+                xm[k, d] -= h
+                fd = (dihedral_angle(*map(tuple, xp)) - dihedral_angle(*map(tuple, xm))) / (2 * h)
+                assert grads[k][d] == pytest.approx(fd, abs=1e-7)
+
+
+def test_dihedral_constraint_is_wrapped_relative_to_the_rest_angle():
+    """C = theta - theta0 mapped into (-pi, pi]: a hinge at 3 rad with rest angle -3 rad is
+    2 pi - 6 = 0.283 rad from rest, not 6 rad."""
+    x = _random_hinges(np.random.default_rng(3), 1)[0]
+    theta = dihedral_angle(*map(tuple, x))
+    for rest in (-3.0, -1.0, 0.5, 3.0):
+        _, c, *_ = dihedral_angle_and_gradient(*map(tuple, x), math.cos(rest), math.sin(rest))
+        expected = (theta - rest + math.pi) % (2 * math.pi) - math.pi
+        assert c == pytest.approx(expected, abs=1e-12)
+
+
+# --------------------------------------------------------------------------------------------
+# Reference substeps (float64, plain loops)
+
+
+def _normals(q, tris):
+    """Area-weighted unit vertex normals."""
+    n = np.zeros_like(q)
+    face = np.cross(q[tris[:, 1]] - q[tris[:, 0]], q[tris[:, 2]] - q[tris[:, 0]])
+    for k in range(3):
+        np.add.at(n, tris[:, k], face)
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.divide(n, length, out=np.zeros_like(n), where=length > 0)
+
+
+def _predict(model, q, qd, accel, dt):
+    """v' = v + dt a, then v'_n *= exp(-drag dt); x' = x + dt v' (pinned particles keep v)."""
+    free = model.particle_inv_mass > 0
+    v = qd.copy()
+    v[free] += dt * accel[free]
+    n = _normals(q, model.tri_indices)
+    vn = np.einsum("ij,ij->i", v, n)
+    v[free] -= (1 - math.exp(-model.drag * dt)) * vn[free, None] * n[free]
+    return q + dt * v, v
+
+
+def _hinge_angle(x0, x1, x2, x3):
+    e = x1 - x0
+    n1 = np.cross(e, x2 - x0)
+    n2 = np.cross(x3 - x0, e)
+    return math.atan2(np.cross(n1, n2) @ e / np.linalg.norm(e), n1 @ n2)
+
+
+def _resolve_sphere(q_prev, x, inv_mass, reach):
+    """The lecture's projection onto the sphere offset by the reach, with Coulomb friction in
+    position form on the substep's displacement (the sphere is at rest at the origin): the
+    tangential displacement is removed while it is below mu times the normal correction, else
+    shortened by mu times it; then, on the curved surface, pushed out along the normal again."""
+    x = x.copy()
+    for i in range(len(x)):
+        r = np.linalg.norm(x[i])
+        depth = reach - (r - RADIUS)
+        if inv_mass[i] == 0 or depth <= 0:
+            continue
+        n = x[i] / r
+        x[i] += depth * n
+        disp = x[i] - q_prev[i]
+        tangential = disp - (disp @ n) * n
+        slip = np.linalg.norm(tangential)
+        limit = FRICTION * depth
+        x[i] -= tangential if slip <= limit else tangential * (limit / slip)
+        r = np.linalg.norm(x[i])
+        if r - RADIUS < reach:
+            x[i] += (reach - (r - RADIUS)) * x[i] / r
+    return x
+
+
+def reference_xpbd_substep(model, q, qd, dt, stretch_iterations, bend_interval):
+    """One XPBD substep (Macklin et al. 2016, eqs. 18 and 26; Macklin et al. 2019): predict,
+    `stretch_iterations` serial Gauss-Seidel sweeps over the distance constraints with the
+    multipliers accumulated, one over the dihedral constraints standing for `bend_interval`
+    substeps (compliance / (bend_interval dt^2); none when 0) with the gradient by central
+    differences (independent of the kernel's analytic one), sphere contact, v = (x - x_prev) / dt."""
+    w = model.particle_inv_mass.astype(np.float64)
+    gravity = np.broadcast_to(model.gravity, q.shape)
+    x, _ = _predict(model, q, qd, gravity, dt)
+    gamma = model.damping_time / dt
+    lam = np.zeros(model.spring_count)
+    for _ in range(stretch_iterations):
+        for s, (i, j) in enumerate(model.spring_indices):
+            k = float(model.spring_stiffness[s])
+            if w[i] + w[j] == 0 or k <= 0:
+                continue
+            d = x[j] - x[i]
+            length = np.linalg.norm(d)
+            grad = d / length
+            alpha = 1.0 / (k * dt * dt)
+            c_dot = grad @ ((x[j] - q[j]) - (x[i] - q[i]))
+            c = length - float(model.spring_rest_length[s])
+            dl = -(c + alpha * lam[s] + gamma * c_dot) / ((1 + gamma) * (w[i] + w[j]) + alpha)
+            lam[s] += dl
+            x[i] -= w[i] * dl * grad
+            x[j] += w[j] * dl * grad
+    h = 1e-7
+    for e, idx in enumerate(model.bend_indices if bend_interval else []):
+        k = float(model.bend_stiffness[e])
+        if k <= 0 or w[idx].sum() == 0:
+            continue
+        c = _hinge_angle(*x[idx]) - float(model.bend_rest_angle[e])
+        c = (c + math.pi) % (2 * math.pi) - math.pi
+        grad = np.zeros((4, 3))
+        for a in range(4):
+            for b in range(3):
+                xp, xm = x[idx].copy(), x[idx].copy()
+                xp[a, b] += h
+                xm[a, b] -= h
+                grad[a, b] = (_hinge_angle(*xp) - _hinge_angle(*xm)) / (2 * h)
+        alpha = 1.0 / (k * bend_interval * dt * dt)
+        c_dot = np.sum(grad * (x[idx] - q[idx]))
+        gwg = np.sum(w[idx] * np.sum(grad * grad, axis=1))
+        dl = -(c + gamma * c_dot) / ((1 + gamma) * gwg + alpha)
+        x[idx] += w[idx, None] * grad * dl
+    x = _resolve_sphere(q, x, w, model.thickness)
+    return x, (x - q) / dt
+
+
+def reference_mass_spring_substep(model, q, qd, dt):
+    """One semi-implicit Euler substep of the spring-damper cloth (Provot 1995): forces summed
+    spring by spring, a = f / m + g, predict, sphere contact, and the velocity of a particle the
+    contact moved = its displacement / dt."""
+    w = model.particle_inv_mass.astype(np.float64)
+    force = np.zeros_like(q)
+    for indices, rest, stiffness, damping in (
+        (model.spring_indices, model.spring_rest_length, model.spring_stiffness, model.spring_damping),
+        (
+            model.bend_spring_indices,
+            model.bend_spring_rest_length,
+            model.bend_spring_stiffness,
+            model.bend_spring_damping,
+        ),
+    ):
+        for s, (i, j) in enumerate(indices):
+            d = q[j] - q[i]
+            length = np.linalg.norm(d)
+            u = d / length
+            f = stiffness[s] * (length - rest[s]) + damping[s] * (u @ (qd[j] - qd[i]))
+            force[i] += f * u
+            force[j] -= f * u
+    accel = force * w[:, None] + model.gravity
+    x, v = _predict(model, q, qd, accel, dt)
+    resolved = _resolve_sphere(q, x, w, model.thickness)
+    moved = np.any(resolved != x, axis=1)
+    v[moved] = (resolved[moved] - q[moved]) / dt
+    return resolved, v
+
+
+# --------------------------------------------------------------------------------------------
+# Kernels against the references
+
+
+def _touching_cloth(solver, precision):
+    """A 6x6 cloth, 10 cm wide, its middle 0.5 mm above the sphere's reach (the thickness), its
+    particles jittered by 0.3 mm (so that every spring and hinge is off its rest state) and moving
+    down at 1.5 m/s and sideways: in the substep (2.5 mm of motion) the middle particles reach the
+    sphere, some stick and some slide. One corner pinned."""
+    scene = small_scene(
+        solver=solver,
+        resolution=6,
+        size=0.1,
+        center=(0.0, RADIUS + 0.0042, 0.0),
+        colliders=(SphereSpec(radius=RADIUS, friction=FRICTION),),
+        precision=precision,
+        substeps=20,
+        self_collision=False,
+        pinned=("corner-x0z0",),
+    )
+    sim = clothsim.Simulation(scene)
+    rng = np.random.default_rng(7)
+    q = sim.state.particle_q.astype(np.float64) + rng.normal(scale=3e-4, size=sim.state.particle_q.shape)
+    qd = np.tile([0.1, -1.5, 0.0], (len(q), 1)) + rng.normal(scale=0.1, size=q.shape)
+    q[sim.pinned] = sim.state.particle_q[sim.pinned]
+    qd[sim.pinned] = 0.0
+    sim.state.particle_q[:] = q
+    sim.state.particle_qd[:] = qd
+    # Start from the values the kernel sees (rounded to its precision).
+    return sim, sim.state.particle_q.astype(np.float64), sim.state.particle_qd.astype(np.float64)
+
+
+def _tolerances(precision, q, dt):
+    """Position and velocity tolerances [m], [m/s].
+
+    float64: the kernels and the reference do the same arithmetic in a different order, and the
+    reference's bending gradient is a central difference (relative error ~1e-9 on corrections of
+    ~1e-5 m): 1e-12 m. float32: each position is rounded to an ulp of |x| (2^-23 * 0.31 m =
+    3.7e-8 m) at every write; a particle takes part in ~20 constraints per sweep, each of which
+    rounds its position again and passes its rounding on to its neighbours through C, so we allow
+    64 ulps of the largest coordinate. Velocities are position differences over dt."""
+    if precision == "float64":
+        atol = 1e-12
+    else:
+        atol = 64 * FLOAT32_ULP * float(np.abs(q).max())
+    return atol, atol / dt
+
+
+def _on_the_sphere(sim, x):
+    """Particles the contact left on the offset surface (to 1 um: the friction step moves them
+    along the tangent, off the curved surface by up to |t|^2 / 2r)."""
+    return np.sum(np.abs(np.linalg.norm(x, axis=1) - RADIUS - sim.model.thickness) < 1e-6)
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+@pytest.mark.parametrize("stretch_iterations, bending_interval", [(1, 1), (3, 2)])
+def test_xpbd_substep_matches_the_reference(precision, stretch_iterations, bending_interval):
+    """Two substeps: the first solves the bending constraints (for `bending_interval` substeps),
+    the second only when the interval is 1."""
+    sim, q, qd = _touching_cloth(SolverName.XPBD, precision)
+    sim.solver.stretch_iterations = stretch_iterations
+    sim.solver.bending_interval = bending_interval
+    dt = sim.frame_dt / sim.substeps
+    atol, vtol = _tolerances(precision, q, dt)
+    for bend_interval in (bending_interval, 1 if bending_interval == 1 else 0):
+        x_ref, v_ref = reference_xpbd_substep(sim.model, q, qd, dt, stretch_iterations, bend_interval)
+        sim.substep()
+        # the case is not trivial: the sphere moved some particles, and the constraints moved all
+        assert _on_the_sphere(sim, x_ref) >= 2
+        np.testing.assert_allclose(sim.state.particle_q, x_ref, rtol=0, atol=atol)
+        np.testing.assert_allclose(sim.state.particle_qd, v_ref, rtol=0, atol=vtol)
+        q = sim.state.particle_q.astype(np.float64)
+        qd = sim.state.particle_qd.astype(np.float64)
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_mass_spring_substep_matches_the_reference(precision):
+    sim, q, qd = _touching_cloth(SolverName.MASS_SPRING, precision)
+    dt = sim.frame_dt / sim.substeps
+    x_ref, v_ref = reference_mass_spring_substep(sim.model, q, qd, dt)
+    sim.substep()
+    atol, vtol = _tolerances(precision, q, dt)
+    assert _on_the_sphere(sim, x_ref) >= 2
+    np.testing.assert_allclose(sim.state.particle_q, x_ref, rtol=0, atol=atol)
+    np.testing.assert_allclose(sim.state.particle_qd, v_ref, rtol=0, atol=vtol)
+
+
+@pytest.mark.parametrize("solver", [SolverName.XPBD, SolverName.MASS_SPRING])
+def test_result_does_not_depend_on_the_thread_count(solver):
+    """Blocks of one colour share no particle and each block runs serially in a fixed order, so
+    the parallel kernels give bitwise the same substep on one thread as on several."""
+    results = []
+    threads = numba.get_num_threads()
+    try:
+        for n in (1, max(2, threads)):
+            numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
+            sim, _, _ = _touching_cloth(solver, "float32")
+            for _ in range(3):
+                sim.substep()
+            results.append(sim.state.particle_q.tobytes() + sim.state.particle_qd.tobytes())
+    finally:
+        numba.set_num_threads(threads)
+    assert results[0] == results[1]
