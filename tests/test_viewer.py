@@ -6,6 +6,7 @@ playwright downloads). Skipped where they are missing, except under CI (CI=true)
 
 from __future__ import annotations
 
+import importlib
 import os
 import shutil
 import socket
@@ -42,7 +43,7 @@ PAGE_TIMEOUT = 60.0
 
 def _require(module: str):
     if os.environ.get("CI"):
-        return __import__(module)
+        return importlib.import_module(module)
     return pytest.importorskip(module)
 
 
