@@ -26,11 +26,12 @@ from clothsim.self_collision import (
     solve_self_contacts,
 )
 
-# The pile stress scene lives with the benchmarks while self-collision is off by default.
 pytestmark = pytest.mark.xfail(
-    reason="issue 5 open: self-collision is off by default; friction, buffer-growth retry and twist still fail",
+    reason="issue 5 open: self-collision is off by default; friction, buffer retry and twist still fail",
     strict=False,
 )
+
+# The pile stress scene lives with the benchmarks while self-collision is off by default.
 PILE_SCENE = Path(__file__).resolve().parents[1] / "benchmarks" / "scenes" / "pile.toml"
 
 COTTON = MATERIAL_PRESETS["cotton"]
