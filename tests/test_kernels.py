@@ -150,12 +150,11 @@ def _resolve_sphere(q_prev, x, inv_mass, reach):
     return x
 
 
-def reference_xpbd_substep(model, q, qd, dt, stretch_iterations, bend_interval):
+def reference_xpbd_substep(model, q, qd, dt, stretch_iterations):
     """One XPBD substep (Macklin et al. 2016, eqs. 18 and 26; Macklin et al. 2019): predict,
     `stretch_iterations` serial Gauss-Seidel sweeps over the distance constraints with the
-    multipliers accumulated, one over the dihedral constraints standing for `bend_interval`
-    substeps (compliance / (bend_interval dt^2); none when 0) with the gradient by central
-    differences (independent of the kernel's analytic one), sphere contact, v = (x - x_prev) / dt."""
+    multipliers accumulated, one over the dihedral constraints (gradient by central differences,
+    independent of the kernel's analytic one), sphere contact, v = (x - x_prev) / dt."""
     w = model.particle_inv_mass.astype(np.float64)
     gravity = np.broadcast_to(model.gravity, q.shape)
     x, _ = _predict(model, q, qd, gravity, dt)
@@ -177,7 +176,7 @@ def reference_xpbd_substep(model, q, qd, dt, stretch_iterations, bend_interval):
             x[i] -= w[i] * dl * grad
             x[j] += w[j] * dl * grad
     h = 1e-7
-    for e, idx in enumerate(model.bend_indices if bend_interval else []):
+    for e, idx in enumerate(model.bend_indices):
         k = float(model.bend_stiffness[e])
         if k <= 0 or w[idx].sum() == 0:
             continue
@@ -190,7 +189,7 @@ def reference_xpbd_substep(model, q, qd, dt, stretch_iterations, bend_interval):
                 xp[a, b] += h
                 xm[a, b] -= h
                 grad[a, b] = (_hinge_angle(*xp) - _hinge_angle(*xm)) / (2 * h)
-        alpha = 1.0 / (k * bend_interval * dt * dt)
+        alpha = 1.0 / (k * dt * dt)
         c_dot = np.sum(grad * (x[idx] - q[idx]))
         gwg = np.sum(w[idx] * np.sum(grad * grad, axis=1))
         dl = -(c + gamma * c_dot) / ((1 + gamma) * gwg + alpha)
@@ -284,17 +283,15 @@ def _on_the_sphere(sim, x):
 
 
 @pytest.mark.parametrize("precision", ["float64", "float32"])
-@pytest.mark.parametrize("stretch_iterations, bending_interval", [(1, 1), (3, 2)])
-def test_xpbd_substep_matches_the_reference(precision, stretch_iterations, bending_interval):
-    """Two substeps: the first solves the bending constraints (for `bending_interval` substeps),
-    the second only when the interval is 1."""
+@pytest.mark.parametrize("stretch_iterations", [1, 2, 3])
+def test_xpbd_substep_matches_the_reference(precision, stretch_iterations):
+    """Two substeps, each against the reference from the kernel's previous state."""
     sim, q, qd = _touching_cloth(SolverName.XPBD, precision)
     sim.solver.stretch_iterations = stretch_iterations
-    sim.solver.bending_interval = bending_interval
     dt = sim.frame_dt / sim.substeps
     atol, vtol = _tolerances(precision, q, dt)
-    for bend_interval in (bending_interval, 1 if bending_interval == 1 else 0):
-        x_ref, v_ref = reference_xpbd_substep(sim.model, q, qd, dt, stretch_iterations, bend_interval)
+    for _ in range(2):
+        x_ref, v_ref = reference_xpbd_substep(sim.model, q, qd, dt, stretch_iterations)
         sim.substep()
         # the case is not trivial: the sphere moved some particles, and the constraints moved all
         assert _on_the_sphere(sim, x_ref) >= 2

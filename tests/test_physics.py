@@ -134,14 +134,7 @@ def _settle_on_sphere(solver):
 @pytest.mark.parametrize(
     "solver",
     [
-        pytest.param(
-            SolverName.XPBD,
-            marks=pytest.mark.xfail(
-                reason="issue 2 open: since the continuous-contact rework one particle of the resting "
-                "cloth keeps 5.3 mm/s (bound 3 mm/s)",
-                strict=False,
-            ),
-        ),
+        SolverName.XPBD,
         SolverName.MASS_SPRING,
     ],
 )

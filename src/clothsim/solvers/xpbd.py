@@ -5,11 +5,11 @@ dynamics"; Macklin, Storey, Lu, Terdiman, Chentanez, Jeschke & Mueller 2019, "Sm
 physics simulation": many short substeps with few constraint iterations each, which converges
 faster than many iterations of one step.
 
-A substep: predict -> detect contacts -> stretch and shear sweeps -> bending (every
-XPBD_BENDING_INTERVAL substeps) -> self-contact -> resolve contacts -> self-crossing failsafe ->
-update velocities (`clothsim.self_collision`). Constraints are solved Gauss-Seidel in the model's
-block layout (`clothsim.model`): blocks of one colour share no particle and run in parallel, each
-in a fixed order, so the result is deterministic and does not depend on the number of threads.
+A substep: predict -> detect contacts -> stretch and shear sweeps -> bending -> self-contact ->
+resolve contacts -> self-crossing failsafe -> update velocities (`clothsim.self_collision`).
+Constraints are solved Gauss-Seidel in the model's block layout (`clothsim.model`): blocks of one
+colour share no particle and run in parallel, each in a fixed order, so the result is
+deterministic and does not depend on the number of threads.
 
 Why the defaults. For every preset the cloth is far stiffer than one Gauss-Seidel sweep can
 resolve (alpha~ = 1 / (k dt^2) is ~1e-3 of the inverse masses), so the stretch that remains is
@@ -22,8 +22,7 @@ is left of it on the sphere. Spring strain on the lecture's scene at 64x64 after
 3.8-3.9 %, 7.3-7.5 %. A second sweep costs far less than more substeps (no prediction, bending or
 contact) and does about as much; bending, the dearest stage, is soft (at 64x64 its alpha~
 exceeds grad C^T M^-1 grad C ten times for leather and two hundred times for silk: the compliant
-limit of eq. 18) and is solved every second substep for two, with no measurable change (3.36 %,
-7.4 % when solved every substep).
+limit of eq. 18) and gets one sweep per substep.
 """
 
 from __future__ import annotations
@@ -54,7 +53,6 @@ __all__ = [
     "XPBDSolver",
     "XPBD_SUBSTEP_RATE",
     "XPBD_STRETCH_ITERATIONS",
-    "XPBD_BENDING_INTERVAL",
     "BLOCK_LANES",
     "PARALLEL_MIN_DISTANCE",
     "PARALLEL_MIN_BENDING",
@@ -66,10 +64,7 @@ every preset at 64x64 keeps its stretch on the lecture's scene within a few per 
 percentile 3.4-3.9 %, maximum 6.8-7.5 % after 2 s; see the module docstring)."""
 
 XPBD_STRETCH_ITERATIONS = 2
-"""Gauss-Seidel sweeps over the stretch and shear constraints per substep."""
-
-XPBD_BENDING_INTERVAL = 2
-"""Substeps per solve of the dihedral bending constraints (see `solve_bending_constraints`)."""
+"""Gauss-Seidel sweeps over the stretch and shear constraints per substep (bending gets one)."""
 
 BLOCK_LANES = 4
 """Blocks of one colour that one thread works through together, element by element (see
@@ -81,8 +76,6 @@ constraint) would not pay for a parallel launch (~10 us on two threads, more on 
 
 PARALLEL_MIN_BENDING = 1024
 """The same for dihedral constraints (~40 ns each)."""
-"""Blocks of one colour that one thread works through together, element by element (see
-`distance_blocks`)."""
 
 
 @njit(cache=True, error_model="numpy", fastmath=FUSED_MULTIPLY_ADD)
@@ -248,23 +241,17 @@ def solve_bending_constraints(
     damping_time,
     block_offsets,
     block_color_offsets,
-    interval,
     dt,
 ):
     """One Gauss-Seidel sweep over dihedral constraints C = theta - theta0 with compliance 1/k, in
-    place on q (V, 3), standing for `interval` substeps of length dt [s].
+    place on q (V, 3).
 
-    A multiple-time-step (impulse) scheme for a soft force (Tuckerman, Berne & Martyna 1992,
-    "Reversible multiple time scale molecular dynamics"): with alpha~ = compliance / (interval dt^2)
-    the compliant limit of eq. (18) moves the particles by -interval dt^2 M^-1 (k C + beta dC/dt)
-    grad C, so the velocity (displacement / dt) changes by the impulse of `interval` substeps;
-    gamma = alpha~ beta~ / dt with beta~ = interval dt^2 beta is damping_time / dt whatever the
-    interval. cos_rest, sin_rest: cos and sin of the rest angles theta0, (B,); stiffness k [N m];
-    the rest as in `solve_distance_constraints`.
+    cos_rest, sin_rest: cos and sin of the rest angles theta0, (B,); stiffness k [N m]; the rest
+    as in `solve_distance_constraints`.
     """
     real = q.dtype.type
     gamma = real(damping_time / dt)
-    inv_dt2 = real(1.0 / (interval * dt * dt))
+    inv_dt2 = real(1.0 / (dt * dt))
     for color in range(block_color_offsets.shape[0] - 1):
         first, last = block_color_offsets[color], block_color_offsets[color + 1]
         if block_offsets[last] - block_offsets[first] < PARALLEL_MIN_BENDING:
@@ -328,7 +315,6 @@ def xpbd_substep(
     bend_stiffness,
     bend_blocks,
     bend_block_colors,
-    bend_interval,
     colliders,
     contact_particle,
     contact_collider,
@@ -336,8 +322,7 @@ def xpbd_substep(
     self_collision,
     dt,
 ):
-    """One XPBD substep from (q, qd) to (q_out, qd_out); the bending constraints are solved for
-    bend_interval substeps (0: not in this substep)."""
+    """One XPBD substep from (q, qd) to (q_out, qd_out)."""
     if drag > 0.0:
         accumulate_vertex_normals(q, tri_indices, normals)
     integrate_and_predict(q, qd, gravity, inv_mass, normals, drag, dt, q_out, qd_out)
@@ -364,21 +349,19 @@ def xpbd_substep(
         stretch_iterations,
         dt,
     )
-    if bend_interval > 0:
-        solve_bending_constraints(
-            q_out,
-            q,
-            inv_mass,
-            bend_indices,
-            bend_cos_rest,
-            bend_sin_rest,
-            bend_stiffness,
-            damping_time,
-            bend_blocks,
-            bend_block_colors,
-            bend_interval,
-            dt,
-        )
+    solve_bending_constraints(
+        q_out,
+        q,
+        inv_mass,
+        bend_indices,
+        bend_cos_rest,
+        bend_sin_rest,
+        bend_stiffness,
+        damping_time,
+        bend_blocks,
+        bend_block_colors,
+        dt,
+    )
     lists_ok = solve_self_contacts(q, q_out, inv_mass, touched, self_collision)
     resolve_contacts(
         colliders,
@@ -401,23 +384,13 @@ class XPBDSolver(Solver):
 
     Attributes:
         stretch_iterations: Gauss-Seidel sweeps over the distance constraints per substep.
-        bending_interval: the dihedral constraints are solved every this many substeps, for that
-            many (`solve_bending_constraints`), starting with the first.
     """
 
     name = "xpbd"
 
-    def __init__(
-        self,
-        model,
-        *,
-        stretch_iterations: int = XPBD_STRETCH_ITERATIONS,
-        bending_interval: int = XPBD_BENDING_INTERVAL,
-    ):
+    def __init__(self, model, *, stretch_iterations: int = XPBD_STRETCH_ITERATIONS):
         super().__init__(model)
         self.stretch_iterations = stretch_iterations
-        self.bending_interval = bending_interval
-        self._substep_count = 0
         self._spring_indices = model.spring_indices.astype(np.uint32)
         self._spring_lambda = np.zeros(model.spring_count, model.dtype)
         self._bend_indices = model.bend_indices.astype(np.uint32)
@@ -454,7 +427,6 @@ class XPBDSolver(Solver):
             model.bend_stiffness,
             model.bend_block_offsets,
             model.bend_block_color_offsets,
-            self.bending_interval if self._substep_count % self.bending_interval == 0 else 0,
             contacts.colliders.arrays,
             contacts.contact_particle,
             contacts.contact_collider,
@@ -464,5 +436,3 @@ class XPBDSolver(Solver):
         )
         if self.self_collision.needs_retry():  # the pair buffers were grown: run the substep again
             self.step(model, state_in, state_out, contacts, dt)
-            return
-        self._substep_count += 1
