@@ -1,6 +1,7 @@
 """The solver kernels against slow, obviously correct references.
 
 - The dihedral angle's analytic gradient against central finite differences.
+- The quadratic bending weights against the geometry of a folding hinge.
 - One XPBD substep and one mass-spring substep of a small cloth touching a sphere, against plain
   NumPy/Python re-implementations in float64: serial Gauss-Seidel in the model's stored order (the
   order the block layout processes the constraints in: blocks of one colour share no particle, so
@@ -20,7 +21,10 @@ import pytest
 from conftest import small_scene
 
 import clothsim
+from clothsim.cloth import ClothTopology
 from clothsim.constraints import dihedral_angle, dihedral_angle_and_gradient
+from clothsim.materials import Material
+from clothsim.model import BEND_FLAT_ANGLE, build_model
 from clothsim.scene import SolverName, SphereSpec
 
 RADIUS = 0.3
@@ -150,11 +154,27 @@ def _resolve_sphere(q_prev, x, inv_mass, reach):
     return x
 
 
+def _cotangent_weights(x0, x1, x2, x3):
+    """Bergou et al. 2006's weights of the hinge (edge x0-x1, wings x2, x3) divided by |e|, from
+    the angles of its two triangles (the model computes them from dot and cross products)."""
+
+    def angle(at, a, b):
+        u, v = a - at, b - at
+        return math.acos(u @ v / (np.linalg.norm(u) * np.linalg.norm(v)))
+
+    c01, c02 = 1 / math.tan(angle(x0, x1, x2)), 1 / math.tan(angle(x0, x1, x3))
+    c03, c04 = 1 / math.tan(angle(x1, x0, x2)), 1 / math.tan(angle(x1, x0, x3))
+    return np.array([c03 + c04, c01 + c02, -c01 - c03, -c02 - c04]) / np.linalg.norm(x1 - x0)
+
+
 def reference_xpbd_substep(model, q, qd, dt, stretch_iterations):
     """One XPBD substep (Macklin et al. 2016, eqs. 18 and 26; Macklin et al. 2019): predict,
     `stretch_iterations` serial Gauss-Seidel sweeps over the distance constraints with the
-    multipliers accumulated, one over the dihedral constraints (gradient by central differences,
-    independent of the kernel's analytic one), sphere contact, v = (x - x_prev) / dt."""
+    multipliers accumulated, one over the bending constraints, sphere contact,
+    v = (x - x_prev) / dt. A hinge the model marks flat (a nonzero row of `bend_weights`) has the
+    quadratic constraint C = sum_i w_i x_i with weights from `_cotangent_weights` of the rest
+    shape, one multiplier per component; any other the dihedral angle, its gradient by central
+    differences (independent of the kernel's analytic one)."""
     w = model.particle_inv_mass.astype(np.float64)
     gravity = np.broadcast_to(model.gravity, q.shape)
     x, _ = _predict(model, q, qd, gravity, dt)
@@ -176,9 +196,19 @@ def reference_xpbd_substep(model, q, qd, dt, stretch_iterations):
             x[i] -= w[i] * dl * grad
             x[j] += w[j] * dl * grad
     h = 1e-7
+    rest = model.particle_rest_q.astype(np.float64)
     for e, idx in enumerate(model.bend_indices):
         k = float(model.bend_stiffness[e])
         if k <= 0 or w[idx].sum() == 0:
+            continue
+        alpha = 1.0 / (k * dt * dt)
+        if np.any(model.bend_weights[e] != 0):
+            kw = _cotangent_weights(*rest[idx])
+            c = kw @ x[idx]
+            c_dot = c - kw @ q[idx]
+            gwg = np.sum(w[idx] * kw * kw)
+            dl = -(c + gamma * c_dot) / ((1 + gamma) * gwg + alpha)
+            x[idx] += (w[idx] * kw)[:, None] * dl[None, :]
             continue
         c = _hinge_angle(*x[idx]) - float(model.bend_rest_angle[e])
         c = (c + math.pi) % (2 * math.pi) - math.pi
@@ -189,7 +219,6 @@ def reference_xpbd_substep(model, q, qd, dt, stretch_iterations):
                 xp[a, b] += h
                 xm[a, b] -= h
                 grad[a, b] = (_hinge_angle(*xp) - _hinge_angle(*xm)) / (2 * h)
-        alpha = 1.0 / (k * dt * dt)
         c_dot = np.sum(grad * (x[idx] - q[idx]))
         gwg = np.sum(w[idx] * np.sum(grad * grad, axis=1))
         dl = -(c + gamma * c_dot) / ((1 + gamma) * gwg + alpha)
@@ -226,6 +255,80 @@ def reference_mass_spring_substep(model, q, qd, dt):
     moved = np.any(resolved != x, axis=1)
     v[moved] = (resolved[moved] - q[moved]) / dt
     return resolved, v
+
+
+# --------------------------------------------------------------------------------------------
+# Quadratic bending weights
+
+
+def _hinge_model(x):
+    """The model of one hinge (edge x0-x1, wings x2, x3), built through an OBJ-like topology."""
+    topology = ClothTopology(
+        rest_q=x,
+        tri_indices=np.array([[0, 1, 2], [1, 0, 3]], np.int32),
+        vertex_area=np.ones(4),
+        stretch_indices=np.zeros((0, 2), np.int32),
+        stretch_weight=np.zeros(0),
+        shear_indices=np.zeros((0, 2), np.int32),
+        shear_weight=np.zeros(0),
+        bend_spring_indices=np.zeros((0, 2), np.int32),
+        bend_spring_half_length=np.zeros(0),
+        bend_indices=np.array([[0, 1, 2, 3]], np.int32),
+        bend_weight=np.ones(1),
+        grid_shape=None,
+        shear_in_stretch=True,
+    )
+    return build_model(topology, Material(), dtype=np.float64)
+
+
+def _random_flat_hinge(rng):
+    """A hinge in the plane y = 0 with wings on both sides of its edge, no angle below 20 deg."""
+    while True:
+        x = np.zeros((4, 3))
+        x[1, 0] = rng.uniform(0.5, 1.5)
+        x[2, [0, 2]] = rng.uniform(-0.5, 1.5), rng.uniform(0.3, 1.0)
+        x[3, [0, 2]] = rng.uniform(-0.5, 1.5), -rng.uniform(0.3, 1.0)
+        angles = []
+        for tri in ((0, 1, 2), (0, 1, 3)):
+            for k in range(3):
+                a, b, c = x[tri[k]], x[tri[(k + 1) % 3]], x[tri[(k + 2) % 3]]
+                u, v = b - a, c - a
+                angles.append(math.acos(u @ v / np.linalg.norm(u) / np.linalg.norm(v)))
+        if min(angles) > math.radians(20):
+            return x
+
+
+def test_quadratic_bending_measures_the_fold_and_ignores_in_plane_motion():
+    """For a flat hinge, C = sum_i w_i x_i is zero for any affine in-plane map (the cotangent
+    Laplacian is exact on linear functions, and sum_i w_i = 0) and has length 2 sin(theta / 2)
+    when the wing x3 rotates by theta about the edge (an isometric fold: only x3 moves, by
+    2 sin(theta / 2) h_B, and w_3 = -1 / h_B). 1e-12: float64 rounding of terms of order 1."""
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        x = _random_flat_hinge(rng)
+        w = _hinge_model(x).bend_weights[0]
+        assert np.allclose(w, _cotangent_weights(*x), rtol=1e-12, atol=0)
+        stretch = np.array([[1.3, 0.0, 0.2], [0.0, 1.0, 0.0], [-0.1, 0.0, 0.8]])  # in the plane y = 0
+        assert np.abs(w @ (x @ stretch.T + rng.normal(size=3))).max() < 1e-12
+        for theta in (0.01, 0.5, 1.5, 3.0):
+            c, s = math.cos(theta), math.sin(theta)
+            folded = x.copy()
+            folded[3] = np.array([[1, 0, 0], [0, c, -s], [0, s, c]]) @ x[3]
+            assert np.linalg.norm(w @ folded) == pytest.approx(2 * math.sin(theta / 2), rel=1e-12)
+
+
+def test_hinges_curved_at_rest_keep_the_dihedral_model():
+    """A hinge whose rest angle exceeds BEND_FLAT_ANGLE gets a zero row of weights."""
+    x = _random_flat_hinge(np.random.default_rng(5))
+    for theta, flat in ((0.5 * BEND_FLAT_ANGLE, True), (2 * BEND_FLAT_ANGLE, False), (0.8, False)):
+        bent = x.copy()
+        bent[3] = (
+            np.array(
+                [[1, 0, 0], [0, math.cos(theta), -math.sin(theta)], [0, math.sin(theta), math.cos(theta)]]
+            )
+            @ x[3]
+        )
+        assert bool(np.any(_hinge_model(bent).bend_weights[0] != 0)) is flat
 
 
 # --------------------------------------------------------------------------------------------
@@ -283,11 +386,15 @@ def _on_the_sphere(sim, x):
 
 
 @pytest.mark.parametrize("precision", ["float64", "float32"])
-@pytest.mark.parametrize("stretch_iterations", [1, 2, 3])
-def test_xpbd_substep_matches_the_reference(precision, stretch_iterations):
-    """Two substeps, each against the reference from the kernel's previous state."""
+@pytest.mark.parametrize("stretch_iterations, hinges", [(1, "flat"), (2, "flat"), (3, "mixed")])
+def test_xpbd_substep_matches_the_reference(precision, stretch_iterations, hinges):
+    """Two substeps, each against the reference from the kernel's previous state. The grid's
+    hinges are all flat at rest (quadratic bending); "mixed" marks every other one as not flat,
+    so that the kernel's dihedral branch runs next to the quadratic one."""
     sim, q, qd = _touching_cloth(SolverName.XPBD, precision)
     sim.solver.stretch_iterations = stretch_iterations
+    if hinges == "mixed":
+        sim.model.bend_weights[::2] = 0.0
     dt = sim.frame_dt / sim.substeps
     atol, vtol = _tolerances(precision, q, dt)
     for _ in range(2):

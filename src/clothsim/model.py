@@ -10,9 +10,16 @@ per-particle masses and per-spring / per-element stiffnesses:
   of cloth the spring represents over its length;
 - shear springs: k = w G (a square cell's two diagonals of stiffness G store G gamma^2 h^2 / 2
   under a shear strain gamma, the continuum's shear energy);
-- dihedral bending (XPBD): E = k (theta - theta0)^2 / 2 with k = B |e|^2 / (A1 + A2) (discrete
+- hinge bending (XPBD): E = k (theta - theta0)^2 / 2 with k = B |e|^2 / (A1 + A2) (discrete
   shells, Grinspun et al. 2003; the constant makes a cylinder of curvature kappa store B kappa^2 / 2
-  per unit area on a regular grid);
+  per unit area on a regular grid). A hinge that is flat at rest (|theta0| <= BEND_FLAT_ANGLE, every
+  hinge of a grid) uses the isometric quadratic model of the same energy instead (Bergou, Wardetzky,
+  Harmon, Zorin & Grinspun 2006, "A quadratic bending model for inextensible surfaces"):
+  E = k |sum_i w_i x_i|^2 / 2 with the cotangent weights of the rest hinge divided by |e|
+  (`bend_weights`). The sum is zero for any flat, in-plane deformed hinge and has length
+  2 sin(theta / 2) when the hinge folds isometrically by theta, so E = 2 k sin^2(theta / 2): the
+  dihedral energy to within 2 % up to theta = 40 deg, 19 % softer at 90 deg. It is linear in the
+  positions, so its XPBD step needs no angle, no normals and no square root;
 - bending springs (mass-spring): a spring across two edges of length 2h shortens by
   h^3 kappa^2 / 3 when the cloth bends to curvature kappa, so its energy is quartic in kappa; its
   stiffness 9 B / (h^4 kappa_ref^2) matches the continuum's B kappa^2 / 2 at the reference
@@ -54,11 +61,17 @@ __all__ = [
     "block_elements",
     "color_blocks",
     "particle_strips",
+    "BEND_FLAT_ANGLE",
     "BEND_REFERENCE_CURVATURE",
     "BLOCK_STRIP_ROWS",
     "BLOCK_COLORS_MAX",
     "COLOR_BLOCK_SIZE",
 ]
+
+BEND_FLAT_ANGLE = 1e-3
+"""Rest dihedral angles [rad] up to this count as flat and get the quadratic bending model; the
+flat model's rest shape is exactly flat, an error in rest curvature of at most this angle per edge
+length (0.06 1/m on a 64x64 metre of cloth, against drape curvatures of 10-100 1/m)."""
 
 BEND_REFERENCE_CURVATURE = 20.0
 """Curvature [1/m] at which the mass-spring model's bending springs match the fabric's bending
@@ -100,6 +113,10 @@ class Model:
         bend_rest_angle: rest dihedral angle [rad], shape (B,).
         bend_stiffness: hinge stiffness k [N m] of each element (energy k (theta - theta0)^2 / 2,
             theta in rad), shape (B,).
+        bend_weights: quadratic bending weights w_i of each element (energy k |sum_i w_i x_i|^2 / 2)
+            [1/m], shape (B, 4); a row of zeros marks a hinge that is not flat at rest, which keeps
+            the dihedral energy (for a flat one w_2 = -1 / h_A, h_A the height of wing A over the
+            edge, is never zero).
         bend_block_offsets, bend_block_color_offsets: blocks of the dihedral elements
             (`block_elements` layout), int64.
         gravity: gravitational acceleration [m/s^2], shape (3,), float64.
@@ -127,6 +144,7 @@ class Model:
     bend_indices: np.ndarray
     bend_rest_angle: np.ndarray
     bend_stiffness: np.ndarray
+    bend_weights: np.ndarray
     bend_block_offsets: np.ndarray
     bend_block_color_offsets: np.ndarray
     gravity: np.ndarray
@@ -263,6 +281,26 @@ def _rest_angles(q: np.ndarray, quads: np.ndarray) -> np.ndarray:
     return out
 
 
+def _bend_weights(q: np.ndarray, quads: np.ndarray, rest_angle: np.ndarray) -> np.ndarray:
+    """Quadratic bending weights (see the module docstring), shape (B, 4), float64: with the edge
+    e = x1 - x0 and the wings x2 (triangle A), x3 (triangle B), Bergou et al.'s
+    K = (c03 + c04, c01 + c02, -c01 - c03, -c02 - c04), c0k and c1k the cotangents of the angles at
+    x0 and x1 of the wing's triangle, divided by |e|; zero rows for hinges that are not flat."""
+    x0, x1, x2, x3 = (q[quads[:, k]] for k in range(4))
+
+    def cot(u, v):
+        cross = np.linalg.norm(np.cross(u, v), axis=1)
+        return np.einsum("ij,ij->i", u, v) / np.where(cross > 0.0, cross, np.inf)
+
+    e = x1 - x0
+    c01, c02 = cot(e, x2 - x0), cot(e, x3 - x0)
+    c03, c04 = cot(-e, x2 - x1), cot(-e, x3 - x1)
+    weights = np.stack([c03 + c04, c01 + c02, -c01 - c03, -c02 - c04], axis=1)
+    weights /= np.linalg.norm(e, axis=1)[:, None]
+    weights[np.abs(rest_angle) > BEND_FLAT_ANGLE] = 0.0
+    return weights
+
+
 def build_model(
     topology: ClothTopology,
     material: Material,
@@ -296,6 +334,7 @@ def build_model(
     qorder, bend_blocks, bend_block_colors = block_elements(quads, particle_strips(q))
     quads = quads[qorder]
     kq = material.bend_stiffness * topology.bend_weight[qorder]
+    rest_angle = _rest_angles(q, quads)
 
     return Model(
         particle_count=n,
@@ -314,8 +353,9 @@ def build_model(
         bend_spring_stiffness=kb.astype(dtype),
         bend_spring_damping=(material.internal_damping * kb).astype(dtype),
         bend_indices=np.ascontiguousarray(quads, np.int32),
-        bend_rest_angle=_rest_angles(q, quads).astype(dtype),
+        bend_rest_angle=rest_angle.astype(dtype),
         bend_stiffness=kq.astype(dtype),
+        bend_weights=_bend_weights(q, quads, rest_angle).astype(dtype),
         bend_block_offsets=bend_blocks,
         bend_block_color_offsets=bend_block_colors,
         gravity=np.asarray(gravity, np.float64),

@@ -187,10 +187,17 @@ def solve_distance_constraints(
 
 @njit(cache=True, error_model="numpy", fastmath=FUSED_MULTIPLY_ADD)
 def bending_blocks(
-    q, q_prev, inv_mass, indices, cos_rest, sin_rest, stiffness, gamma, inv_dt2, offsets, b0, b1
+    q, q_prev, inv_mass, indices, weights, cos_rest, sin_rest, stiffness, gamma, inv_dt2, offsets, b0, b1
 ):
-    """Gauss-Seidel over the dihedral constraints of blocks b0:b1 of one colour, interleaved as
-    in `distance_blocks`: gather, `dihedral_angle_and_gradient`, `xpbd_delta_lambda`, scatter."""
+    """Gauss-Seidel over the bending constraints of blocks b0:b1 of one colour, interleaved as in
+    `distance_blocks`: gather, the constraint and its gradient, `xpbd_delta_lambda`, scatter.
+
+    A flat hinge (a nonzero row of weights, `clothsim.model`) has the vector constraint
+    C = sum_i w_i x_i with energy k |C|^2 / 2: its gradient is w_i times the identity, so each
+    component takes `xpbd_delta_lambda` with sum_i w_i^2 / m_i, and x_i moves by w_i / m_i times
+    the vector of multipliers. Any other hinge has C = theta - theta0
+    (`dihedral_angle_and_gradient`).
+    """
     zero = q.dtype.type(0.0)
     longest = 0
     for b in range(b0, b1):
@@ -206,6 +213,21 @@ def bending_blocks(
             i0, i1, i2, i3 = indices[e, 0], indices[e, 1], indices[e, 2], indices[e, 3]
             w0, w1, w2, w3 = inv_mass[i0], inv_mass[i1], inv_mass[i2], inv_mass[i3]
             if w0 + w1 + w2 + w3 == 0.0:
+                continue
+            k0, k1, k2, k3 = weights[e, 0], weights[e, 1], weights[e, 2], weights[e, 3]
+            if k2 != 0.0:
+                gwg = w0 * k0 * k0 + w1 * k1 * k1 + w2 * k2 * k2 + w3 * k3 * k3
+                alpha = inv_dt2 / k
+                for d in range(3):
+                    c = k0 * q[i0, d] + k1 * q[i1, d] + k2 * q[i2, d] + k3 * q[i3, d]
+                    c_dot_dt = c - (
+                        k0 * q_prev[i0, d] + k1 * q_prev[i1, d] + k2 * q_prev[i2, d] + k3 * q_prev[i3, d]
+                    )
+                    dl = xpbd_delta_lambda(c, gwg, alpha, gamma, c_dot_dt, zero)
+                    q[i0, d] += w0 * k0 * dl
+                    q[i1, d] += w1 * k1 * dl
+                    q[i2, d] += w2 * k2 * dl
+                    q[i3, d] += w3 * k3 * dl
                 continue
             x0 = (q[i0, 0], q[i0, 1], q[i0, 2])
             x1 = (q[i1, 0], q[i1, 1], q[i1, 2])
@@ -235,6 +257,7 @@ def solve_bending_constraints(
     q_prev,
     inv_mass,
     indices,
+    weights,
     cos_rest,
     sin_rest,
     stiffness,
@@ -243,9 +266,10 @@ def solve_bending_constraints(
     block_color_offsets,
     dt,
 ):
-    """One Gauss-Seidel sweep over dihedral constraints C = theta - theta0 with compliance 1/k, in
-    place on q (V, 3).
+    """One Gauss-Seidel sweep over the bending constraints with compliance 1/k, in place on q
+    (V, 3) (`bending_blocks`).
 
+    weights: quadratic bending weights (B, 4) [1/m] (`clothsim.model.Model.bend_weights`);
     cos_rest, sin_rest: cos and sin of the rest angles theta0, (B,); stiffness k [N m]; the rest
     as in `solve_distance_constraints`.
     """
@@ -260,6 +284,7 @@ def solve_bending_constraints(
                 q_prev,
                 inv_mass,
                 indices,
+                weights,
                 cos_rest,
                 sin_rest,
                 stiffness,
@@ -277,6 +302,7 @@ def solve_bending_constraints(
                 q_prev,
                 inv_mass,
                 indices,
+                weights,
                 cos_rest,
                 sin_rest,
                 stiffness,
@@ -310,6 +336,7 @@ def xpbd_substep(
     spring_block_colors,
     stretch_iterations,
     bend_indices,
+    bend_weights,
     bend_cos_rest,
     bend_sin_rest,
     bend_stiffness,
@@ -354,6 +381,7 @@ def xpbd_substep(
         q,
         inv_mass,
         bend_indices,
+        bend_weights,
         bend_cos_rest,
         bend_sin_rest,
         bend_stiffness,
@@ -422,6 +450,7 @@ class XPBDSolver(Solver):
             model.spring_block_color_offsets,
             self.stretch_iterations,
             self._bend_indices,
+            model.bend_weights,
             self._bend_cos_rest,
             self._bend_sin_rest,
             model.bend_stiffness,
