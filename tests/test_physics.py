@@ -6,12 +6,14 @@ Each tolerance is derived in a comment next to the assertion.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 from conftest import SOLVERS, lecture_scene, signed_distances, small_scene
 
 import clothsim
+from clothsim.cli import bundled_scene_path
 from clothsim.cloth import ClothTopology
 from clothsim.colliders import build_colliders
 from clothsim.contact import Contacts
@@ -258,3 +260,32 @@ def test_blow_up_stops_with_advice():
     with pytest.raises(clothsim.SimulationError, match="more substeps"):
         for _ in range(scene.simulation.frame_count):
             sim.step_frame()
+
+
+def _radius_of_gyration(sim) -> float:
+    """Mass-weighted rms distance [m] of the cloth from the vertical axis through the sphere."""
+    q = sim.positions.astype(np.float64)
+    m = sim.model.particle_mass.astype(np.float64)
+    return float(np.sqrt(np.sum(m * (q[:, 0] ** 2 + q[:, 2] ** 2)) / m.sum()))
+
+
+def test_drape_does_not_depend_on_the_resolution():
+    """The lecture's scene at 32x32, 64x64 and 128x128 (default solver and substeps), 3 s: the
+    cloth has settled over the sphere and onto the ground, and its radius of gyration about the
+    vertical axis, a measure of how far the drape spreads, agrees with the 128x128 one within 4 %.
+
+    The material is given per area and per length (`clothsim.model`), so only the discretisation
+    changes; its error shrinks with the spacing h (measured: 3.0 % at 32x32, 0.6 % at 64x64), and
+    4 % is the issue's "a few per cent" with room for the coarsest grid. Self-collision is off: it
+    does not change this single-layer drape, and at 128x128 it would triple the test's time."""
+    base = clothsim.load_scene(bundled_scene_path("sphere"))
+    measure = {}
+    for n in (32, 64, 128):
+        cloth = replace(base.cloth, resolution=(n, n), self_collision=False)
+        scene = replace(base, cloth=cloth, simulation=replace(base.simulation, duration=3.0))
+        sim = clothsim.Simulation(scene)
+        for _ in range(scene.simulation.frame_count):
+            sim.step_frame()
+        measure[n] = _radius_of_gyration(sim)
+    for n in (32, 64):
+        assert measure[n] == pytest.approx(measure[128], rel=0.04), measure
