@@ -3,8 +3,8 @@
 The pile scene (`clothsim/scenes/pile.toml`): a 1 m square cloth held edge-down, tilted 15 degrees
 from the vertical, is dropped from 0.3 m onto the ground and folds onto itself into a pile. Here
 the cloth is rebuilt at n x n vertices for each n, and the same simulated interval is timed with
-`[cloth] self_collision` on and off; the substep count is the solver's default (fixed per second,
-so every resolution takes the same number of substeps). Numba compiles before timing starts.
+`[cloth] self_collision` on and off; the substep count is the scene's (60 per frame) for XPBD and
+the solver's default for mass-spring. Numba compiles before timing starts.
 
     python benchmarks/bench_self_collision.py                  # n = 32, 64, 128, 256
     python benchmarks/bench_self_collision.py --sizes 32 64 --duration 1.0 --solver mass-spring
@@ -27,10 +27,10 @@ from pathlib import Path
 import numpy as np
 
 import clothsim
+from clothsim.cli import bundled_scene_path
 from clothsim.cloth import grid_cloth
 
-# The pile stress scene lives with the benchmarks while self-collision is off by default.
-PILE_SCENE = Path(__file__).resolve().parents[1] / "benchmarks" / "scenes" / "pile.toml"
+PILE_SCENE = bundled_scene_path("pile")
 
 
 def write_pile_cloth(path: Path, n: int, *, size: float = 1.0, bottom: float = 0.3, tilt_deg: float = 15.0):
@@ -66,7 +66,9 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
 
     base = clothsim.load_scene(PILE_SCENE)
-    base = replace(base, simulation=replace(base.simulation, solver=args.solver))
+    # The scene's substeps are chosen for XPBD; mass-spring takes its own stable default.
+    substeps = base.simulation.substeps if args.solver == "xpbd" else None
+    base = replace(base, simulation=replace(base.simulation, solver=args.solver, substeps=substeps))
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for n in args.sizes:

@@ -31,10 +31,16 @@ def run(scene):
     return sim, start
 
 
+# The twist scene forces stretch: its pinned edges stay 1 m apart while they turn by +-pi/6 in
+# 0.5 s, so a fibre at r = 0.5 m from the axis becomes a helix of strain sqrt(1 + (r pi/3)^2) - 1
+# = 13 %, concentrated next to the pins (19 % measured at 16 x 16); 10 % on top of that.
+FORCED_STRAIN = {"twist": 0.13}
+
+
 @pytest.mark.parametrize("name", bundled_scene_names())
 def test_bundled_scene_runs_within_its_invariants(name):
     """Finite, pins fixed, and no stretch beyond 10 % anywhere at the end (a cloth that tears or
-    explodes fails this long before it fails 'finite')."""
+    explodes fails this long before it fails 'finite'), beyond what the scene forces."""
     scene = shrunk(name, duration=0.5)
     sim, start = run(scene)
     q = sim.positions
@@ -44,7 +50,7 @@ def test_bundled_scene_runs_within_its_invariants(name):
     m = sim.model
     i, j = m.spring_indices.T
     strain = np.linalg.norm(q[j] - q[i], axis=1) / m.spring_rest_length - 1.0
-    assert strain.max() < 0.10
+    assert strain.max() < 0.10 + FORCED_STRAIN.get(name, 0.0)
 
 
 def test_sphere_scene_drapes_over_the_sphere():

@@ -21,6 +21,7 @@ from clothsim.check import (
     intersecting_pairs,
     triangles_intersect,
 )
+from clothsim.materials import MATERIAL_PRESETS
 from clothsim.results import ResultWriter
 from clothsim.scene import ClothSpec, KeyframeSpec, PlaneSpec, Scene, SphereSpec
 
@@ -323,3 +324,19 @@ def test_cli_bad_input_exits_2_with_one_line(tmp_path, capsys, what):
     err = capsys.readouterr().err
     assert err.startswith("clothsim check: ") and len(err.strip().splitlines()) == 1
     assert "Traceback" not in err
+
+
+def test_result_of_several_cloths_with_a_missing_mesh_is_still_checked(tmp_path):
+    """A result of a `[[cloth]]` scene whose cloth OBJ is gone (moved to another machine): the
+    checker still reads the cloths' shared material and the analytic colliders from the header."""
+    q, faces = _strip()
+    scene = _strip_scene([PlaneSpec(point=(0.0, 0.0, -0.5), normal=(0.0, 0.0, 1.0))])
+    data = scene.to_dict()
+    mesh_cloth = {"shape": "mesh", "mesh": str(tmp_path / "gone.obj"), "material": "denim"}
+    data["cloth"] = [mesh_cloth, dict(mesh_cloth)]
+    writer = ResultWriter(tmp_path / "r", scene=data, faces=faces, particle_count=len(q), fps=30.0)
+    with writer:
+        writer.write_frame(0.0, q)
+    report = check_result(tmp_path / "r")
+    assert report.ok and report.colliders == ["#1 plane"]
+    assert report.thickness == MATERIAL_PRESETS["denim"].thickness

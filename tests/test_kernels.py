@@ -430,6 +430,7 @@ def test_result_does_not_depend_on_the_thread_count(solver):
         for n in (1, max(2, threads)):
             numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
             sim, _, _ = _touching_cloth(solver, "float32")
+            sim.solver.launch.forced = n > 1  # parallel launches on several threads, not the chooser's pick
             for _ in range(3):
                 sim.substep()
             results.append(sim.state.particle_q.tobytes() + sim.state.particle_qd.tobytes())

@@ -12,10 +12,12 @@ import pytest
 
 import clothsim
 from clothsim.check import check_result, intersecting_pairs
+from clothsim.cli import bundled_scene_path
 from clothsim.cloth import grid_cloth, mesh_cloth
+from clothsim.colliders import build_colliders
 from clothsim.materials import MATERIAL_PRESETS
 from clothsim.model import build_model
-from clothsim.scene import ClothSpec, Scene, SimulationSettings, SolverName, grid_pin_names
+from clothsim.scene import ClothSpec, Scene, SimulationSettings, SolverName, SphereSpec, grid_pin_names
 from clothsim.self_collision import (
     CCD_GAP_FACTOR,
     SelfCollision,
@@ -26,13 +28,7 @@ from clothsim.self_collision import (
     solve_self_contacts,
 )
 
-pytestmark = pytest.mark.xfail(
-    reason="issue 5 open: self-collision is off by default; friction, buffer retry and twist still fail",
-    strict=False,
-)
-
-# The pile stress scene lives with the benchmarks while self-collision is off by default.
-PILE_SCENE = Path(__file__).resolve().parents[1] / "benchmarks" / "scenes" / "pile.toml"
+PILE_SCENE = bundled_scene_path("pile")
 
 COTTON = MATERIAL_PRESETS["cotton"]
 THICKNESS = COTTON.thickness
@@ -225,6 +221,46 @@ def test_fast_edge_does_not_pass_through_an_edge():
     assert len(intersecting_pairs(q, model.tri_indices)[0]) == 0
 
 
+def test_failsafe_leaves_no_vertex_inside_a_collider():
+    """A small triangle slides over the top of a sphere, its lowest vertex on the sphere's offset
+    surface (radius + thickness) at both ends of the substep; a pinned triangle standing across
+    the path stops it halfway. The stopped vertex lies on the chord, which dips rho (1 - cos phi)
+    = 0.38 mm below the offset surface in the middle: the failsafe must project it back out
+    (to float64 roundoff), and still stop it before the obstacle."""
+    rho, phi = 0.3 + THICKNESS, 0.05
+    start = np.array([-rho * math.sin(phi), rho * math.cos(phi), 0.0])
+    end = np.array([rho * math.sin(phi), rho * math.cos(phi), 0.0])
+
+    def triangle(p):
+        radial = p / np.linalg.norm(p)
+        return np.array([p, p + [0.0, 0.0, 0.01], p + 0.01 * radial])
+
+    obstacle = np.array([[0.0, 0.28, -0.05], [0.0, 0.28, 0.05], [0.0, 0.36, 0.0]])
+    model, _, q_prev, target = _thrown(triangle(start), triangle(end), obstacle)
+    colliders = build_colliders([SphereSpec(center=(0.0, 0.0, 0.0), radius=0.3, friction=0.0)])
+    sc = SelfCollision(model, colliders=colliders)
+    halfway = 0.5 * (q_prev + target)
+    assert len(intersecting_pairs(halfway, model.tri_indices)[0]) == 1  # unchecked, it passes through
+    q = _stage(sc, model, q_prev, target, proximity=False)
+    assert sc.stats["failsafe_events"] == 1
+    assert np.linalg.norm(q[3:], axis=1).min() >= rho - 1e-12
+    assert q[3, 0] < 0.0  # stopped before the obstacle in x = 0
+    assert len(intersecting_pairs(q, model.tri_indices)[0]) == 0
+
+
+def test_blow_up_is_reported_with_self_collision_on():
+    """Mass-spring at one substep a frame explodes; the failsafe stops the vertices it sees
+    crossing, but the simulation still stops with the blow-up advice instead of freezing."""
+    scene = Scene(
+        simulation=SimulationSettings(solver=SolverName.MASS_SPRING, substeps=1, duration=1.0),
+        cloth=ClothSpec(resolution=(16, 16), self_collision=True),
+    ).validated()
+    sim = clothsim.Simulation(scene)
+    with pytest.raises(clothsim.SimulationError, match="more substeps"):
+        for _ in range(scene.simulation.frame_count):
+            sim.step_frame()
+
+
 # --------------------------------------------------------------------------------------------
 # Whole scenes: the pile (bundled) and the twist, at sizes CI can afford.
 
@@ -245,9 +281,10 @@ def _pile(tmp_path, n=16, *, duration=1.5, solver=SolverName.XPBD, self_collisio
     obj = tmp_path / f"pile_{n}.obj"
     _write_pile_cloth(obj, n)
     scene = clothsim.load_scene(PILE_SCENE)
+    substeps = scene.simulation.substeps if solver is SolverName.XPBD else None  # its stable default
     return replace(
         scene,
-        simulation=replace(scene.simulation, duration=duration, solver=solver),
+        simulation=replace(scene.simulation, duration=duration, solver=solver, substeps=substeps),
         cloth=replace(scene.cloth, mesh=str(obj), self_collision=self_collision),
     ).validated()
 
@@ -282,7 +319,14 @@ def test_pile_has_no_self_intersection_at_any_frame(tmp_path, solver):
     report = check_result(out)
     assert report.ok, report.summary()
     assert report.frame_count == scene.simulation.frame_count + 1
-    q = np.asarray(clothsim.load_result(out).positions[-1], np.float64)
+    positions = np.asarray(clothsim.load_result(out).positions, np.float64)
+    # The contact response must not tear the cloth apart: 2.5 % is the largest spring strain over
+    # all frames at this size (the bundled 32 x 32 scene keeps it within 10 %, tested with the
+    # bundled scenes).
+    i, j = sim.model.spring_indices.T
+    strain = np.linalg.norm(positions[:, j] - positions[:, i], axis=2) / sim.model.spring_rest_length - 1.0
+    assert strain.max() < 0.05
+    q = positions[-1]
     d = _vertex_layer_distance(q, sim.faces, sim.model.particle_rest_q, THICKNESS)
     touching = d[d < 2 * THICKNESS]
     assert len(touching) > 10  # it did fold onto itself
@@ -308,74 +352,159 @@ def test_self_collision_is_deterministic(tmp_path):
     assert np.array_equal(finals[0], finals[1])
 
 
-def test_growing_the_pair_buffers_repeats_the_substep_exactly(tmp_path):
-    """Start with pair buffers far too small: the solver grows them and repeats the substep from
-    the same input, so the run is identical to one that never ran out of room."""
+def test_pair_buffers_grow_on_demand(tmp_path):
+    """Start with pair and grid buffers far too small: the solver grows them and repeats the
+    substep (the lists are then rebuilt at its start, so the run differs from one that never ran
+    out of room, but not from another run that did), and no frame has intersecting triangles."""
     finals = []
-    for tiny in (False, True):
+    for _ in range(2):
         sim = clothsim.Simulation(_pile(tmp_path, duration=0.6))
-        if tiny:
-            a = sim.solver.self_collision.arrays
-            sim.solver.self_collision.arrays = a._replace(
-                vt_pairs=a.vt_pairs[:4].copy(),
-                ee_pairs=a.ee_pairs[:4].copy(),
-                cell_entries=a.cell_entries[:8].copy(),
-            )
-        for _ in range(sim.frame_count):
-            sim.step_frame()
+        a = sim.solver.self_collision.arrays
+        sim.solver.self_collision.arrays = a._replace(
+            vt_pairs=a.vt_pairs[:4].copy(),
+            ee_pairs=a.ee_pairs[:4].copy(),
+            cell_entries=a.cell_entries[:8].copy(),
+        )
+        report = check_result(sim.run(tmp_path / "out"))
+        assert report.ok, report.summary()
+        assert sim.solver.self_collision.arrays.ee_pairs.shape[0] > 4
         finals.append(sim.positions)
     assert np.array_equal(finals[0], finals[1])
 
 
-def test_scene_key_turns_self_collision_off():
+@pytest.mark.parametrize("on", [True, False])
+def test_scene_key_switches_self_collision(on):
+    """Self-collision is on by default; `[cloth] self_collision` survives the dict round trip
+    (results store it) and decides whether the stage runs."""
     assert ClothSpec().self_collision is True
-    off = Scene(cloth=ClothSpec(resolution=(8, 8), self_collision=False)).validated()
-    assert off.cloth.self_collision is False
-    sim = clothsim.Simulation(off)
+    scene = Scene(cloth=ClothSpec(resolution=(8, 8), self_collision=on)).validated()
+    assert Scene.from_dict(scene.to_dict()).cloth.self_collision is on
+    sim = clothsim.Simulation(scene)
     sim.step_frame()
-    assert not sim.solver.self_collision.enabled and sim.solver.self_collision.stats["rebuilds"] == 0
-
-
-class RotatingEdges:
-    """Stands in for the scene's pin paths: the cloth's edges x0 and x1 turn about the x axis in
-    opposite directions at `rate` [rad/s] each (positions at t0, velocity reaching t1's)."""
-
-    def __init__(self, rest, n, rate):
-        names = grid_pin_names(n, n)
-        self.rest, self.rate = rest.astype(np.float64), rate
-        self.edges = ((np.array(names["edge-x0"]), 1.0), (np.array(names["edge-x1"]), -1.0))
-
-    def _at(self, idx, angle):
-        p = self.rest[idx].copy()
-        c, s = math.cos(angle), math.sin(angle)
-        p[:, 1], p[:, 2] = (
-            c * self.rest[idx, 1] - s * self.rest[idx, 2],
-            s * self.rest[idx, 1] + c * self.rest[idx, 2],
-        )
-        return p
-
-    def apply(self, state, t0, t1):
-        for idx, sign in self.edges:
-            x0 = self._at(idx, sign * self.rate * t0)
-            state.particle_q[idx] = x0
-            state.particle_qd[idx] = (
-                (self._at(idx, sign * self.rate * t1) - x0) / (t1 - t0) if t1 > t0 else 0.0
-            )
+    assert sim.solver.self_collision is sim.self_collision
+    assert sim.self_collision.enabled is on
+    assert (sim.self_collision.stats["rebuilds"] > 0) is on
 
 
 def test_twist_has_no_self_intersection_at_any_frame(tmp_path):
-    """The twist test (two opposite edges turned in opposite directions at pi/3 rad/s each, no
-    gravity) at 16 x 16 for 3 s: a full turn of relative twist wraps the cloth into a rope
-    pressed together by its own tension; no frame has intersecting triangles."""
+    """The bundled twist scene (two opposite edges turned in opposite directions at pi/3 rad/s
+    each, no gravity) at 16 x 16 for 3 s: a full turn of relative twist winds the cloth into a
+    rope pressed together by its own tension. No frame has intersecting triangles, the rope's
+    layers touch (self-contact corrections) and the pinned edges are exactly on their circles
+    (the pins are kinematic: an edge vertex at distance r from the axis has turned by pi/3 t)."""
     n = 16
-    scene = Scene(
-        simulation=SimulationSettings(duration=3.0, fps=30, gravity=(0.0, 0.0, 0.0)),
-        cloth=ClothSpec(
-            resolution=(n, n), size=(1.0, 1.0), center=(0.0, 0.0, 0.0), pinned=("edge-x0", "edge-x1")
-        ),
+    scene = clothsim.load_scene(bundled_scene_path("twist"))
+    assert scene.cloth.self_collision and scene.simulation.gravity == (0.0, 0.0, 0.0)
+    scene = replace(
+        scene,
+        simulation=replace(scene.simulation, duration=3.0),
+        cloth=replace(scene.cloth, resolution=(n, n)),
     ).validated()
     sim = clothsim.Simulation(scene)
-    sim.pin_paths = RotatingEdges(sim.model.particle_rest_q, n, math.pi / 3)
+    out = sim.run(tmp_path / "out")
+    report = check_result(out)
+    assert report.ok, report.summary()
+    assert sim.self_collision.stats["contact_corrections"] > 0
+    rest = sim.model.particle_rest_q
+    names = grid_pin_names(n, n)
+    angle = math.pi / 3 * sim.time
+    for edge, sign in (("edge-x0", 1.0), ("edge-x1", -1.0)):
+        idx = np.array(names[edge])
+        y, z = rest[idx, 1] - 1.0, rest[idx, 2]
+        c, s_ = math.cos(sign * angle), math.sin(sign * angle)
+        expected = np.stack([rest[idx, 0], 1.0 + c * y - s_ * z, s_ * y + c * z], axis=1)
+        np.testing.assert_allclose(sim.positions[idx], expected, atol=1e-6)  # float32 positions
+    # The rope: far from the pins the cloth has wound up; its largest distance from the axis, 0.5 m
+    # while flat, is below half of that (0.15 m measured).
+    q = sim.positions
+    middle = np.abs(rest[:, 0]) < 0.2
+    assert np.hypot(q[middle, 1] - 1.0, q[middle, 2]).max() < 0.25
+
+
+# --------------------------------------------------------------------------------------------
+# Several cloths in one scene.
+
+
+def _two_cloths(*, self_collision: bool = True, n: int = 24, duration: float = 1.5) -> Scene:
+    """Two cloths dropped on the lecture's sphere, the smaller one 5 cm above the larger."""
+    lower = ClothSpec(
+        resolution=(n, n), size=(1.0, 1.0), center=(0.0, 0.45, 0.0), self_collision=self_collision
+    )
+    upper = replace(lower, size=(0.8, 0.8), center=(0.03, 0.5, -0.02))
+    return Scene(
+        simulation=SimulationSettings(duration=duration),
+        cloth=lower,
+        extra_cloths=(upper,),
+        colliders=(SphereSpec(center=(0.0, 0.0, 0.0), radius=0.3, friction=0.4),),
+    ).validated()
+
+
+def test_two_cloths_on_the_sphere_do_not_pass_through_each_other(tmp_path):
+    """Both cloths are one model (the second one's vertices follow the first one's): no frame has
+    intersecting triangles, within or between them, and at the end the upper cloth lies on the
+    lower one on the sphere top, at least 3/4 of the thickness above it (as in the pile); without
+    self-collision the upper one falls through the lower one onto the sphere. (24 x 24: the checker
+    measures the sphere against whole triangles, and a triangle's diagonal of 6 cm sags 1.6 mm
+    between its vertices, within the thickness they keep; at 12 x 12 it would sag 7 mm, into the
+    sphere.)"""
+    n = 24
+    sim = clothsim.Simulation(_two_cloths(n=n))
+    assert sim.model.particle_count == 2 * n * n
+    report = check_result(sim.run(tmp_path / "on"))
+    assert report.ok, report.summary()
+    q = sim.positions
+    lower, upper = q[: n * n], q[n * n :]
+    # Near the top of the sphere (within 5 cm of its vertical axis) the lower cloth rests on the
+    # sphere at radius + thickness, and the upper one on the lower one.
+    near_top = [np.hypot(c[:, 0], c[:, 2]) < 0.05 for c in (lower, upper)]
+    radius_lower = np.linalg.norm(lower[near_top[0]], axis=1)
+    radius_upper = np.linalg.norm(upper[near_top[1]], axis=1)
+    assert radius_lower.min() == pytest.approx(0.3 + THICKNESS, abs=1e-5)
+    assert radius_upper.min() >= 0.3 + 1.75 * THICKNESS
+    off = check_result(clothsim.Simulation(_two_cloths(n=n, self_collision=False)).run(tmp_path / "off"))
+    assert off.pair_count.max() > 0
+
+
+def test_cloth_array_round_trip_and_single_table(tmp_path):
+    """`[[cloth]]` gives several cloths, a single `[cloth]` table stays one; the dict round trip
+    keeps them; cloths of different materials cannot share one model."""
+    scene = _two_cloths()
+    assert len(scene.cloths) == 2 and isinstance(scene.to_dict()["cloth"], list)
+    assert Scene.from_dict(scene.to_dict()).cloths == scene.cloths
+    single = Scene(cloth=ClothSpec(resolution=(8, 8))).validated()
+    assert single.cloths == (single.cloth,) and isinstance(single.to_dict()["cloth"], dict)
+    path = tmp_path / "two.toml"
+    path.write_text(
+        "[[cloth]]\nresolution = [8, 8]\n[[cloth]]\nresolution = [6, 6]\ncenter = [0.0, 0.7, 0.0]\n"
+        'material = "silk"\n'
+    )
+    with pytest.raises(clothsim.SceneError, match="share one material"):
+        clothsim.load_scene(path)
+
+
+def test_stack_scene_has_no_intersection_at_any_frame(tmp_path):
+    """The bundled stack (three cloths dropped onto the sphere, one onto the other) at about 24 x 24
+    each for 1.5 s: no frame has intersecting triangles or a penetration of the sphere, and on the
+    sphere top the three cloths lie in their order, each at least 3/4 of the thickness above the
+    one below (resolutions as in the two-cloth test, for the checker's whole-triangle sphere test)."""
+    scene = clothsim.load_scene(bundled_scene_path("stack"))
+    resolutions = ((24, 24), (22, 22), (20, 20))
+    cloths = [replace(c, resolution=r) for c, r in zip(scene.cloths, resolutions, strict=True)]
+    scene = replace(
+        scene,
+        simulation=replace(scene.simulation, duration=1.5),
+        cloth=cloths[0],
+        extra_cloths=tuple(cloths[1:]),
+    ).validated()
+    sim = clothsim.Simulation(scene)
     report = check_result(sim.run(tmp_path / "out"))
     assert report.ok, report.summary()
-    assert sim.solver.self_collision.stats["contact_corrections"] > 0
+    q = sim.positions
+    bounds = np.cumsum([0] + [r[0] * r[1] for r in resolutions])
+    radii = []
+    for start, end in zip(bounds[:-1], bounds[1:], strict=True):
+        part = q[start:end]
+        near_top = np.hypot(part[:, 0], part[:, 2]) < 0.05
+        radii.append(np.linalg.norm(part[near_top], axis=1).min())
+    assert radii[0] == pytest.approx(0.3 + THICKNESS, abs=1e-5)
+    assert radii[1] >= radii[0] + 0.75 * THICKNESS and radii[2] >= radii[1] + 0.75 * THICKNESS

@@ -814,7 +814,10 @@ def _result_scene(result):
     except SceneError:
         data = result.header["scene"]
         material = {f.name for f in fields(Material)}
-        cloth = {k: v for k, v in data.get("cloth", {}).items() if k in material or k == "material"}
+        cloth = data.get("cloth", {})
+        if isinstance(cloth, list):  # several cloths share one material; the first one tells it
+            cloth = cloth[0] if cloth else {}
+        cloth = {k: v for k, v in cloth.items() if k in material or k == "material"}
         colliders = [c for c in data.get("colliders", []) if c.get("shape") != "mesh"]
         stripped = {"cloth": cloth, "colliders": colliders}
         scene = Scene.from_dict(stripped, source=str(result.directory))

@@ -15,7 +15,7 @@ import numpy as np
 
 from clothsim.scene import ClothShape, ClothSpec, SceneError, grid_pin_names
 
-__all__ = ["ClothTopology", "grid_cloth", "mesh_cloth", "build_cloth", "load_obj_mesh"]
+__all__ = ["ClothTopology", "grid_cloth", "mesh_cloth", "build_cloth", "merge_topologies", "load_obj_mesh"]
 
 
 @dataclass(frozen=True)
@@ -258,3 +258,39 @@ def build_cloth(spec: ClothSpec) -> ClothTopology:
     vertices, faces = load_obj_mesh(spec.mesh)
     vertices = vertices + np.asarray(spec.translate)
     return mesh_cloth(vertices, faces, origin=str(spec.mesh))
+
+
+def merge_topologies(topologies) -> ClothTopology:
+    """Several cloths as one topology: their particles one after the other (cloth k's vertex i has
+    index i plus the vertex counts of the cloths before it), every element's indices offset the same
+    way. The result is a mesh (grid_shape None) even when every part is a grid; the parts must agree
+    on `shear_in_stretch` (all grids or all meshes). One cloth is returned as it is."""
+    topologies = list(topologies)
+    if len(topologies) == 1:
+        return topologies[0]
+    if len({t.shear_in_stretch for t in topologies}) != 1:
+        raise ValueError("cannot merge grid and mesh cloths: their stretch springs carry different moduli")
+    offsets = np.cumsum([0] + [t.particle_count for t in topologies[:-1]])
+
+    def indices(name: str) -> np.ndarray:
+        parts = [getattr(t, name) + o for t, o in zip(topologies, offsets, strict=True)]
+        return np.concatenate(parts).astype(getattr(topologies[0], name).dtype)
+
+    def values(name: str) -> np.ndarray:
+        return np.concatenate([getattr(t, name) for t in topologies])
+
+    return ClothTopology(
+        rest_q=values("rest_q"),
+        tri_indices=indices("tri_indices"),
+        vertex_area=values("vertex_area"),
+        stretch_indices=indices("stretch_indices"),
+        stretch_weight=values("stretch_weight"),
+        shear_indices=indices("shear_indices"),
+        shear_weight=values("shear_weight"),
+        bend_spring_indices=indices("bend_spring_indices"),
+        bend_spring_half_length=values("bend_spring_half_length"),
+        bend_indices=indices("bend_indices"),
+        bend_weight=values("bend_weight"),
+        grid_shape=None,
+        shear_in_stretch=topologies[0].shear_in_stretch,
+    )

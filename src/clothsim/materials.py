@@ -2,7 +2,9 @@
 
 A material describes the fabric, not the mesh: the solvers turn these continuum quantities into
 per-spring and per-constraint values (see `clothsim.model`), so the same material drapes the same
-way at any resolution, up to discretisation error.
+way at any resolution, up to discretisation error. The one exception is `DISCRETE_FIELDS`: a
+problem stated per spring and per particle (the classic mass-spring benchmark) gives those values
+directly, and then the drape does depend on the resolution, as that problem intends.
 
 Where the preset values come from
 ---------------------------------
@@ -30,7 +32,11 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, fields, replace
 
-__all__ = ["Material", "MATERIAL_PRESETS", "material_preset"]
+__all__ = ["Material", "MATERIAL_PRESETS", "material_preset", "DISCRETE_FIELDS"]
+
+DISCRETE_FIELDS = ("spring_stiffness", "spring_damping", "particle_mass")
+"""Material fields that give the discrete mass-spring model directly (per spring, per particle)
+instead of the fabric's continuum moduli; None (the default) when not used."""
 
 
 @dataclass(frozen=True)
@@ -48,6 +54,14 @@ class Material:
             stiffness k gets the damping coefficient internal_damping * k [N s/m].
         thickness: collision thickness [m]: cloth keeps this distance from colliders.
         friction: cloth-on-cloth Coulomb friction coefficient (self-contact).
+        spring_stiffness: discrete spring model (mass-spring solver only): when set, every
+            stretch, shear and bending spring gets this stiffness [N/m] instead of one derived
+            from the moduli above (which are then unused), as in the classic reference problem
+            that other frameworks run; None (default) derives the springs from the fabric.
+        spring_damping: damping coefficient [N s/m] of every spring along its axis, with
+            spring_stiffness (default 0 then); None uses internal_damping * k.
+        particle_mass: mass of every particle [kg] instead of density times the lumped
+            vertex area; None (default) uses density.
     """
 
     density: float = 0.15
@@ -58,6 +72,9 @@ class Material:
     internal_damping: float = 2e-5
     thickness: float = 0.004
     friction: float = 0.4
+    spring_stiffness: float | None = None
+    spring_damping: float | None = None
+    particle_mass: float | None = None
 
     def with_overrides(self, **overrides: float) -> Material:
         """Return a copy with the given fields replaced."""
@@ -69,9 +86,11 @@ class Material:
     def validate(self) -> list[tuple[str, float, str]]:
         """Return (field, value, what is allowed) for every invalid field; empty when valid."""
         problems = []
-        positive = ("density", "stretch_stiffness", "thickness")
+        positive = ("density", "stretch_stiffness", "thickness", "spring_stiffness", "particle_mass")
         for f in fields(self):
             value = getattr(self, f.name)
+            if value is None and f.name in DISCRETE_FIELDS:
+                continue
             if not isinstance(value, (int, float)) or isinstance(value, bool):
                 problems.append((f.name, value, "a number"))
             elif not math.isfinite(value):
@@ -88,6 +107,8 @@ class Material:
                     f"at most stretch_stiffness ({self.stretch_stiffness})",
                 )
             )
+        if not problems and self.spring_damping is not None and self.spring_stiffness is None:
+            problems.append(("spring_damping", self.spring_damping, "given together with spring_stiffness"))
         return problems
 
 

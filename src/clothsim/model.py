@@ -26,6 +26,9 @@ per-particle masses and per-spring / per-element stiffnesses:
   curvature kappa_ref and keeps the drape independent of the resolution (the energy per area
   k h^4 kappa^4 / 18 does not depend on h);
 - damping: c = internal_damping * k for every spring (Rayleigh damping).
+- the discrete model given directly (`clothsim.materials.DISCRETE_FIELDS`): spring_stiffness and
+  spring_damping replace every spring's k and c (stretch, shear and bending springs alike), and
+  particle_mass every particle's mass.
 
 Constraint layouts for race-free parallel Gauss-Seidel, deterministic whatever the number of
 threads: elements are grouped into blocks, and the blocks into colours such that no two blocks of
@@ -312,7 +315,10 @@ def build_model(
     """Turn cloth geometry and a material into the solver's arrays (see the module docstring)."""
     q = topology.rest_q
     n = len(q)
-    mass = material.density * topology.vertex_area
+    if material.particle_mass is None:
+        mass = material.density * topology.vertex_area
+    else:  # the discrete model given directly (`clothsim.materials.DISCRETE_FIELDS`)
+        mass = np.full(n, float(material.particle_mass))
     inv_mass = 1.0 / mass
     if pinned is not None and len(pinned):
         inv_mass[np.asarray(pinned, dtype=np.int64)] = 0.0
@@ -329,6 +335,13 @@ def build_model(
     h = topology.bend_spring_half_length
     kb = 9.0 * material.bend_stiffness / (h**4 * BEND_REFERENCE_CURVATURE**2)
     brest = np.linalg.norm(q[bsprings[:, 1]] - q[bsprings[:, 0]], axis=1)
+    c, cb = material.internal_damping * k, material.internal_damping * kb
+    damping_time = float(material.internal_damping)
+    if material.spring_stiffness is not None:  # every spring given directly in N/m, N s/m
+        k, kb = np.full(len(k), material.spring_stiffness), np.full(len(kb), material.spring_stiffness)
+        damping = material.spring_damping or 0.0
+        c, cb = np.full(len(k), damping), np.full(len(kb), damping)
+        damping_time = damping / material.spring_stiffness  # the same Rayleigh ratio c / k
 
     quads = topology.bend_indices
     qorder, bend_blocks, bend_block_colors = block_elements(quads, particle_strips(q))
@@ -345,13 +358,13 @@ def build_model(
         spring_indices=np.ascontiguousarray(springs, np.int32),
         spring_rest_length=rest.astype(dtype),
         spring_stiffness=k.astype(dtype),
-        spring_damping=(material.internal_damping * k).astype(dtype),
+        spring_damping=c.astype(dtype),
         spring_block_offsets=spring_blocks,
         spring_block_color_offsets=spring_block_colors,
         bend_spring_indices=np.ascontiguousarray(bsprings, np.int32),
         bend_spring_rest_length=brest.astype(dtype),
         bend_spring_stiffness=kb.astype(dtype),
-        bend_spring_damping=(material.internal_damping * kb).astype(dtype),
+        bend_spring_damping=cb.astype(dtype),
         bend_indices=np.ascontiguousarray(quads, np.int32),
         bend_rest_angle=rest_angle.astype(dtype),
         bend_stiffness=kq.astype(dtype),
@@ -360,7 +373,7 @@ def build_model(
         bend_block_color_offsets=bend_block_colors,
         gravity=np.asarray(gravity, np.float64),
         drag=float(material.damping),
-        damping_time=float(material.internal_damping),
+        damping_time=damping_time,
         thickness=float(material.thickness),
         material=material,
         grid_shape=topology.grid_shape,

@@ -242,7 +242,8 @@ class ClothSpec:
         overrides: material fields given in the scene (density, stretch_stiffness, ...).
         pinned: vertex indices, or grid names ("corner-x0z0", "edge-x1", ...).
         self_collision: keep the cloth from passing through itself (`clothsim.self_collision`);
-            default false (see the README: the stage still has known failures).
+            default true: any free cloth can fold onto itself, so it is on unless a scene turns
+            it off (for speed, where the cloth provably cannot touch itself).
     """
 
     shape: ClothShape = ClothShape.GRID
@@ -255,7 +256,7 @@ class ClothSpec:
     material: str = "cotton"
     overrides: Mapping[str, float] = field(default_factory=dict)
     pinned: tuple = ()
-    self_collision: bool = False
+    self_collision: bool = True
 
     def resolved_material(self) -> Material:
         return MATERIAL_PRESETS[self.material].with_overrides(**dict(self.overrides))
@@ -401,10 +402,13 @@ class PinSpec:
         vertices: vertex indices or grid names ("corner-x1z1", "edge-z0", ...).
         keyframes: the path (PinKeyframeSpec, ...); before the first keyframe the vertices hold
             its target, after the last one the last target.
+        angular_velocity: the vertices also turn rigidly about their rest centroid (carried along
+            the path) at this angular velocity [rad/s], world axes, from time 0.
     """
 
     vertices: tuple = ()
     keyframes: tuple[PinKeyframeSpec, ...] = ()
+    angular_velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -433,7 +437,7 @@ _CLOTH_KEYS = [
     _Key("velocity", _vector(3), (0.0, 0.0, 0.0)),
     _Key("material", _material_name, "cotton"),
     _Key("pinned", _pin_list, ()),
-    _Key("self_collision", lambda x: _boolean(x), False),  # _boolean is defined with the [render] keys
+    _Key("self_collision", lambda x: _boolean(x), True),  # _boolean is defined with the [render] keys
 ] + [_Key(name, _number, None) for name in _MATERIAL_KEYS]
 
 
@@ -518,7 +522,11 @@ _KEYFRAME_KEYS = [
     _Key("rotation", _vector(3), None),
 ]
 
-_PIN_KEYS = [_Key("vertices", _pin_list), _Key("keyframes", _table_list)]
+_PIN_KEYS = [
+    _Key("vertices", _pin_list),
+    _Key("keyframes", _table_list),
+    _Key("angular_velocity", _vector(3), (0.0, 0.0, 0.0)),
+]
 
 _PIN_KEYFRAME_KEYS = [
     _Key("time", _nonnegative),
@@ -697,7 +705,11 @@ class Scene:
 
     Attributes:
         simulation: time, gravity and solver settings.
-        cloth: the cloth.
+        cloth: the cloth (the first one of a `[[cloth]]` array).
+        extra_cloths: the further cloths of a `[[cloth]]` array (ClothSpec, ...); the simulation
+            merges all of them into one model (`clothsim.cloth.merge_topologies`), so they collide
+            with each other as with themselves. They share one material; `[[pins]]` refer to the
+            first cloth.
         colliders: collider specs (SphereSpec, PlaneSpec, BoxSpec, CapsuleSpec, CylinderSpec,
             MeshSpec).
         pins: animated pins (PinSpec, ...): cloth vertices that follow keyframed paths.
@@ -709,6 +721,7 @@ class Scene:
 
     simulation: SimulationSettings = field(default_factory=SimulationSettings)
     cloth: ClothSpec = field(default_factory=ClothSpec)
+    extra_cloths: tuple = ()
     colliders: tuple = ()
     pins: tuple = ()
     output: OutputSettings = field(default_factory=OutputSettings)
@@ -731,11 +744,16 @@ class Scene:
 
         sim = {f.name: plain(getattr(self.simulation, f.name)) for f in fields(self.simulation)}
         sim = {k: v for k, v in sim.items() if v is not None}
-        cloth = {
-            f.name: plain(getattr(self.cloth, f.name)) for f in fields(self.cloth) if f.name != "overrides"
-        }
-        cloth = {k: v for k, v in cloth.items() if v is not None}
-        cloth.update(dict(self.cloth.overrides))
+
+        def cloth_table(spec: ClothSpec) -> dict[str, Any]:
+            table = {f.name: plain(getattr(spec, f.name)) for f in fields(spec) if f.name != "overrides"}
+            table = {k: v for k, v in table.items() if v is not None}
+            table.update(dict(spec.overrides))
+            return table
+
+        cloth: Any = cloth_table(self.cloth)
+        if self.extra_cloths:
+            cloth = [cloth] + [cloth_table(c) for c in self.extra_cloths]
         colliders = [{f.name: plain(getattr(c, f.name)) for f in fields(c)} for c in self.colliders]
         out = {
             "simulation": sim,
@@ -766,7 +784,15 @@ class Scene:
         sim = SimulationSettings(
             **_read_table(data.get("simulation", {}), _SIMULATION_KEYS, "[simulation]", origin)
         )
-        cloth = _read_cloth(data.get("cloth", {}), origin, base_dir)
+        cloths = _read_cloths(data.get("cloth", {}), origin, base_dir)
+        cloth = cloths[0]
+        for spec in cloths:
+            for key in ("spring_stiffness", "spring_damping"):
+                if key in spec.overrides and sim.solver is not SolverName.MASS_SPRING:
+                    raise SceneError(
+                        f"{origin}: [cloth] {key} = {spec.overrides[key]!r}: only allowed with "
+                        f'[simulation] solver = "mass-spring" (the solver is "{sim.solver.value}")'
+                    )
         raw_colliders = data.get("colliders", [])
         if not isinstance(raw_colliders, list):
             raise SceneError(f"{origin}: colliders must be an array of tables ([[colliders]])")
@@ -780,6 +806,7 @@ class Scene:
         return cls(
             simulation=sim,
             cloth=cloth,
+            extra_cloths=cloths[1:],
             colliders=colliders,
             pins=pins,
             output=output,
@@ -787,10 +814,45 @@ class Scene:
             source=source,
         )
 
+    @property
+    def cloths(self) -> tuple[ClothSpec, ...]:
+        """Every cloth of the scene: `cloth`, then `extra_cloths`."""
+        return (self.cloth, *self.extra_cloths)
+
     def validated(self) -> Scene:
         """Run a Python-built scene through the same checks as a file; return the checked copy."""
         base = Path(self.source).parent if self.source else None
         return Scene.from_dict(self.to_dict(), source=self.source, base_dir=base)
+
+
+def _read_cloths(raw: Any, origin: str, base_dir: Path | None) -> tuple[ClothSpec, ...]:
+    """A `[cloth]` table, or a `[[cloth]]` array of them (several cloths in one scene)."""
+    if not isinstance(raw, list):
+        return (_read_cloth(raw, origin, base_dir),)
+    if not raw:
+        raise SceneError(f"{origin}: [[cloth]] is empty: give at least one cloth")
+    cloths = tuple(
+        _read_cloth(table, f"{origin}: [[cloth]] #{k + 1}", base_dir) for k, table in enumerate(raw)
+    )
+    first = cloths[0]
+    for k, spec in enumerate(cloths[1:], start=2):
+        # One model holds all of them: one material, and one kind of spring layout.
+        if spec.resolved_material() != first.resolved_material():
+            raise SceneError(
+                f"{origin}: [[cloth]] #{k}: material differs from [[cloth]] #1; the cloths of a scene "
+                "share one material (same preset and the same material keys)"
+            )
+        if (spec.shape is ClothShape.GRID) != (first.shape is ClothShape.GRID):
+            raise SceneError(
+                f'{origin}: [[cloth]] #{k} shape = "{spec.shape.value}": the cloths of a scene are '
+                f'either all grids or all meshes ([[cloth]] #1 has shape = "{first.shape.value}")'
+            )
+        if spec.self_collision != first.self_collision:
+            raise SceneError(
+                f"{origin}: [[cloth]] #{k} self_collision = {str(spec.self_collision).lower()}: the "
+                "cloths of a scene are either all self-colliding or none"
+            )
+    return cloths
 
 
 def _read_cloth(raw: Any, origin: str, base_dir: Path | None) -> ClothSpec:
@@ -801,6 +863,7 @@ def _read_cloth(raw: Any, origin: str, base_dir: Path | None) -> ClothSpec:
     material = MATERIAL_PRESETS[values["material"]].with_overrides(**overrides)
     for name, value, allowed in material.validate():
         raise SceneError(f"{origin}: [cloth] {name} = {value!r}: must be {allowed}")
+    _check_discrete_overrides(overrides, origin)
     if values["shape"] is ClothShape.MESH:
         if values["mesh"] is None:
             raise SceneError(f'{origin}: [cloth] shape = "mesh" needs the key mesh = "path/to/cloth.obj"')
@@ -833,6 +896,24 @@ def _read_cloth(raw: Any, origin: str, base_dir: Path | None) -> ClothSpec:
                 f"vertices (0 to {vertex_count - 1})"
             )
     return ClothSpec(**values, overrides=overrides)
+
+
+_REPLACED_BY = {
+    "spring_stiffness": ("stretch_stiffness", "shear_stiffness", "bend_stiffness", "internal_damping"),
+    "particle_mass": ("density",),
+}
+"""Fabric keys that a discrete key makes meaningless: giving both is a contradiction."""
+
+
+def _check_discrete_overrides(overrides: Mapping[str, float], origin: str) -> None:
+    """Reject a scene that gives a discrete spring/mass key and a fabric key it replaces."""
+    for key, replaced in _REPLACED_BY.items():
+        for other in replaced:
+            if key in overrides and other in overrides:
+                raise SceneError(
+                    f"{origin}: [cloth] {other} = {overrides[other]!r}: must be left out when {key} "
+                    f"is given ({key} = {overrides[key]!r} replaces it)"
+                )
 
 
 def _read_collider(raw: Any, where: str, origin: str, base_dir: Path | None = None):
@@ -947,7 +1028,13 @@ def _read_pins(raw_pins: Any, origin: str, cloth: ClothSpec) -> tuple:
                     f"keyframe #{k} ({keyframes[-1].time!r})"
                 )
             keyframes.append(PinKeyframeSpec(**kf))
-        pins.append(PinSpec(vertices=values["vertices"], keyframes=tuple(keyframes)))
+        pins.append(
+            PinSpec(
+                vertices=values["vertices"],
+                keyframes=tuple(keyframes),
+                angular_velocity=values["angular_velocity"],
+            )
+        )
     return tuple(pins)
 
 

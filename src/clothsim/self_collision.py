@@ -23,7 +23,13 @@ A substep calls two stages, both compiled, serial and deterministic:
    rigid motion: a vertex only ever shortens its own straight step, so the start state, which is
    intersection-free, bounds what can happen); the pairs of every vertex so stopped are tested
    again until none is left, and after `FAILSAFE_MAX_PASSES` passes every free vertex stays at its
-   start. Pinned (kinematic) vertices are never moved.
+   start. Pinned (kinematic) vertices are never moved. A shortened step ends on the chord between
+   two points outside the colliders, which can dip into a curved collider's offset surface (by
+   the chord's sagitta, tens of micrometres on the lecture's sphere): every vertex the failsafe
+   moves is projected back out of the colliders (`clothsim.contact.resolve_contact`, without
+   friction), and as that bends its path, its pairs are tested again like those of a shortened
+   vertex. So no vertex ends a substep inside a collider, whichever stage moved it last (where a
+   moving collider sweeps a vertex against the cloth, the collider wins).
 
 Broad phase (Ten Minute Physics, "Spatial hashing", with boxes instead of points): the boxes of all
 vertices, edges and triangles, padded by half the thickness plus a per-vertex half-skin, are
@@ -37,8 +43,8 @@ displacements, so every pair that can come within `thickness` is listed); the ha
 vertex grows with its motion, so fast motion rebuilds the lists with a longer reach instead of
 being capped. Pair lists live in preallocated buffers; when a
 rebuild needs more room the stage sets a flag, and `SelfCollision.needs_retry` grows the buffers so
-that the solver repeats the substep from the same input (a substep is a pure function of its input
-state).
+that the solver repeats the substep from the same input state, with the lists rebuilt at its start
+(a run that grows its buffers is as deterministic as any other).
 
 Pairs that are closer than `thickness` in the cloth's rest shape (neighbours on a fine mesh) get no
 proximity response, which would fight the cloth's own elasticity; they still get continuous
@@ -52,6 +58,10 @@ from typing import NamedTuple
 
 import numpy as np
 from numba import njit
+
+from clothsim.colliders import P_THICKNESS, ColliderSet, build_colliders
+from clothsim.contact import resolve_contact
+from clothsim.mesh_collider import query_stack
 
 __all__ = [
     "SelfCollision",
@@ -118,7 +128,8 @@ _VT_COUNT, _EE_COUNT, _ENTRIES, _OVERFLOW, _REBUILDS, _REVERTED, _FAILSAFE, _ALL
 )
 _COUNTS_SIZE = 9
 # Indices into SelfCollisionArrays.state.
-_FORCE_REBUILD = 0
+_FORCE_REBUILD, _PEAK_STEP = 0, 1
+_STATE_SIZE = 2
 
 
 class SelfCollisionArrays(NamedTuple):
@@ -128,7 +139,11 @@ class SelfCollisionArrays(NamedTuple):
         enabled: 1 to handle self-collision, 0 to skip both stages, shape (1,), int64.
         thickness: collision thickness [m], shape (1,), float64.
         friction: cloth-on-cloth Coulomb coefficient, shape (1,), float64.
-        state: a force-rebuild flag, shape (1,), float64.
+        state: a force-rebuild flag and the longest step [m] of a free vertex that the failsafe was
+            given since `SelfCollision.take_peak_step` (before it shortened any), shape (2,), float64.
+        colliders: the scene's colliders (`clothsim.colliders.ColliderArrays`, posed in place for
+            every substep): the failsafe projects the vertices it moves out of them.
+        contact_thickness: the cloth's collision thickness against colliders [m], shape (1,).
         counts: listed vertex-triangle and edge-edge pairs, grid entries, overflow flag and
             statistics (rebuilds, vertices the failsafe stopped short, failsafe events, all
             reverted, contact corrections), shape (9,), int64.
@@ -158,13 +173,14 @@ class SelfCollisionArrays(NamedTuple):
         failsafe_pass: pass in which the failsafe last shortened each vertex's step (0 = not),
             shape (V,), int32.
         failsafe_step: fraction of its step each vertex keeps, shape (V,), float64.
-        failsafe_end: the end positions before the failsafe [m], shape (V, 3), float64.
     """
 
     enabled: np.ndarray
     thickness: np.ndarray
     friction: np.ndarray
     state: np.ndarray
+    colliders: object
+    contact_thickness: np.ndarray
     counts: np.ndarray
     tri_indices: np.ndarray
     edge_indices: np.ndarray
@@ -193,7 +209,6 @@ class SelfCollisionArrays(NamedTuple):
     item_cell: np.ndarray
     failsafe_pass: np.ndarray
     failsafe_step: np.ndarray
-    failsafe_end: np.ndarray
 
 
 # --------------------------------------------------------------------------------------------
@@ -836,6 +851,14 @@ def _apply_pairs(q, q_prev, inv_mass, touched, sc, n_vt, n_all, friction_pass):
 
 
 @njit(cache=True)
+def _finite(q) -> bool:
+    for i in range(q.shape[0]):
+        if not (math.isfinite(q[i, 0]) and math.isfinite(q[i, 1]) and math.isfinite(q[i, 2])):
+            return False
+    return True
+
+
+@njit(cache=True)
 def solve_self_contacts(q_prev, q, inv_mass, touched, sc):
     """Push apart every vertex-triangle and edge-edge pair closer than the thickness, with friction.
 
@@ -843,7 +866,7 @@ def solve_self_contacts(q_prev, q, inv_mass, touched, sc):
     constraint or force stage [m], (V, 3), changed in place. touched (V,) uint8 is set to 1 for
     every particle moved. Returns False when a buffer overflowed (see `SelfCollision.needs_retry`).
     """
-    if sc.enabled[0] == 0:
+    if sc.enabled[0] == 0 or not _finite(q):  # a blown-up simulation is the caller's to report
         return True
     if not _ensure_lists(q_prev, q, sc):
         return False
@@ -947,37 +970,82 @@ def _ee_ccd(q_prev, q, a0, a1, b0, b1, gap) -> float:
 
 
 @njit(cache=True, inline="always")
-def _shorten(q, q_prev, q_end, inv_mass, alpha, touched, changed, i, beta, pass_index) -> bool:
-    """Scale free vertex i's step of this substep by beta (alpha[i] is the fraction of q_end - q_prev
-    it keeps); True when the step got shorter."""
-    if inv_mass[i] == 0.0:
+def _shorten(q, q_prev, inv_mass, alpha, touched, changed, i, beta, pass_index) -> bool:
+    """Scale free vertex i's step of this substep, q - q_prev, by beta < 1 (alpha[i] is the product
+    of the factors so far; below FAILSAFE_MIN_STEP the vertex goes back to its start). True when
+    the step got shorter."""
+    if inv_mass[i] == 0.0 or alpha[i] == 0.0:
         return False
     new = alpha[i] * beta
-    if new < FAILSAFE_MIN_STEP:
-        new = 0.0
-    if new >= alpha[i]:
-        return False
-    alpha[i] = new
+    factor = beta if new >= FAILSAFE_MIN_STEP else 0.0
+    alpha[i] = new if new >= FAILSAFE_MIN_STEP else 0.0
     for d in range(3):
-        q[i, d] = q_prev[i, d] + new * (q_end[i, d] - q_prev[i, d])
+        q[i, d] = q_prev[i, d] + factor * (q[i, d] - q_prev[i, d])
     changed[i] = pass_index
     touched[i] = 1
     return True
 
 
 @njit(cache=True)
+def _project_out_of_colliders(q_prev, q, inv_mass, changed, pass_index, sc, stack):
+    """Project every free vertex that the failsafe moved in this pass (changed == pass_index) out
+    of the colliders' offset surfaces, without friction (`clothsim.contact.resolve_contact` on its
+    path q_prev -> q): a shortened step ends on a chord between two points outside a collider,
+    which may dip into a curved one."""
+    colliders = sc.colliders
+    for i in range(q.shape[0]):
+        if changed[i] != pass_index or inv_mass[i] == 0.0:
+            continue
+        for c in range(colliders.kind.shape[0]):
+            reach = sc.contact_thickness[0] + colliders.params[c, P_THICKNESS]
+            moved, y0, y1, y2 = resolve_contact(
+                colliders,
+                c,
+                q_prev[i, 0],
+                q_prev[i, 1],
+                q_prev[i, 2],
+                q[i, 0],
+                q[i, 1],
+                q[i, 2],
+                reach,
+                0.0,
+                stack,
+            )
+            if moved:
+                q[i, 0], q[i, 1], q[i, 2] = y0, y1, y2
+
+
+@njit(cache=True)
 def prevent_self_crossing(q_prev, q, inv_mass, touched, sc):
     """Continuous detection on the straight paths q_prev -> q; the free vertices of every pair that
     would come too close stop short, at CCD_BACKOFF times the time up to which the pair is safe
-    (in place on q), and the pairs they belong to are tested again, until none is left.
+    (in place on q), are projected out of the colliders, and the pairs they belong to are tested
+    again, until none is left.
 
-    The paths stay straight (a vertex only ever shortens its own step), so a pair that passes the
-    test on the final paths cannot cross; starting from an intersection-free q_prev, q is
-    intersection-free too. Must be the last change to q in a substep. Returns False when a buffer
-    overflowed.
+    The paths stay straight (a vertex only ever shortens its own step, or is pushed out of a
+    collider, and is then tested again on its new path), so a pair that passes the test on the
+    final paths cannot cross; starting from an intersection-free q_prev, q is intersection-free
+    too. Must be the last change to q in a substep. A q that is not finite (a blown-up
+    simulation) is left alone, for the caller to report. Returns False when a buffer overflowed.
     """
     if sc.enabled[0] == 0:
         return True
+    # The longest step it was given, for the caller's blow-up check: a failsafe that stopped every
+    # vertex of an exploding cloth would otherwise hide the explosion.
+    peak = 0.0
+    for i in range(q.shape[0]):
+        if inv_mass[i] == 0.0:
+            continue
+        s = 0.0
+        for d in range(3):
+            x = q[i, d] - q_prev[i, d]
+            s += x * x
+        if not s <= peak * peak:  # also true for NaN
+            if not math.isfinite(s):
+                sc.state[_PEAK_STEP] = np.inf
+                return True
+            peak = math.sqrt(s)
+    sc.state[_PEAK_STEP] = max(sc.state[_PEAK_STEP], peak)
     if not _ensure_lists(q_prev, q, sc):
         return False
     thickness = sc.thickness[0]
@@ -986,12 +1054,10 @@ def prevent_self_crossing(q_prev, q, inv_mass, touched, sc):
     tris, edges = sc.tri_indices, sc.edge_indices
     vt_pairs, vt_distance, ee_pairs, ee_distance = sc.vt_pairs, sc.vt_distance, sc.ee_pairs, sc.ee_distance
     n_vt, n_ee = sc.counts[_VT_COUNT], sc.counts[_EE_COUNT]
-    changed, alpha, q_end = sc.failsafe_pass, sc.failsafe_step, sc.failsafe_end
+    changed, alpha = sc.failsafe_pass, sc.failsafe_step
     changed[:] = 0
     alpha[:] = 1.0
-    for i in range(q.shape[0]):
-        for d in range(3):
-            q_end[i, d] = q[i, d]
+    stack = query_stack()
     any_change = False
     settled = False
     for p in range(1, FAILSAFE_MAX_PASSES + 1):
@@ -1008,7 +1074,7 @@ def prevent_self_crossing(q_prev, q, inv_mass, touched, sc):
             if safe < 1.0:
                 beta = CCD_BACKOFF * safe
                 for i in (v, a, b, c):
-                    change |= _shorten(q, q_prev, q_end, inv_mass, alpha, touched, changed, i, beta, p)
+                    change |= _shorten(q, q_prev, inv_mass, alpha, touched, changed, i, beta, p)
         for k in range(n_ee):
             e, f = ee_pairs[k, 0], ee_pairs[k, 1]
             a0, a1, b0, b1 = edges[e, 0], edges[e, 1], edges[f, 0], edges[f, 1]
@@ -1021,15 +1087,20 @@ def prevent_self_crossing(q_prev, q, inv_mass, touched, sc):
             if safe < 1.0:
                 beta = CCD_BACKOFF * safe
                 for i in (a0, a1, b0, b1):
-                    change |= _shorten(q, q_prev, q_end, inv_mass, alpha, touched, changed, i, beta, p)
+                    change |= _shorten(q, q_prev, inv_mass, alpha, touched, changed, i, beta, p)
         if not change:
             settled = True
             break
+        _project_out_of_colliders(q_prev, q, inv_mass, changed, p, sc, stack)
         any_change = True
     if not settled:
-        # No fixed point within the pass budget: the start state is intersection-free, use it.
+        # No fixed point within the pass budget: the start state is intersection-free, use it
+        # (out of the colliders at their end pose).
+        last = FAILSAFE_MAX_PASSES + 1
         for i in range(q.shape[0]):
-            _shorten(q, q_prev, q_end, inv_mass, alpha, touched, changed, i, 0.0, FAILSAFE_MAX_PASSES + 1)
+            alpha[i] = 1.0
+            _shorten(q, q_prev, inv_mass, alpha, touched, changed, i, 0.0, last)
+        _project_out_of_colliders(q_prev, q, inv_mass, changed, last, sc, stack)
         sc.counts[_ALL_REVERTED] += 1
     if any_change:
         sc.counts[_FAILSAFE] += 1
@@ -1060,6 +1131,8 @@ class SelfCollision:
 
     Args:
         model: the cloth's `clothsim.model.Model` (triangles, rest positions, thickness, material).
+        colliders: the scene's colliders (`clothsim.colliders.ColliderSet`), which the failsafe
+            keeps the vertices it moves out of; default none.
         enabled: False gives arrays that make both stages return at once.
         thickness: collision thickness [m]; default the model's.
         friction: cloth-on-cloth Coulomb coefficient; default the model material's.
@@ -1070,9 +1143,17 @@ class SelfCollision:
     """
 
     def __init__(
-        self, model, *, enabled: bool = True, thickness: float | None = None, friction: float | None = None
+        self,
+        model,
+        *,
+        colliders: ColliderSet | None = None,
+        enabled: bool = True,
+        thickness: float | None = None,
+        friction: float | None = None,
     ):
         self.enabled = bool(enabled)
+        if colliders is None:
+            colliders = build_colliders(())
         thickness = float(model.thickness if thickness is None else thickness)
         friction = float(model.material.friction if friction is None else friction)
         if self.enabled:
@@ -1090,7 +1171,9 @@ class SelfCollision:
             enabled=np.array([1 if self.enabled else 0], np.int64),
             thickness=np.array([thickness]),
             friction=np.array([friction]),
-            state=np.array([1.0]),
+            state=np.array([1.0] + [0.0] * (_STATE_SIZE - 1)),
+            colliders=colliders.arrays,
+            contact_thickness=np.array([float(model.thickness)]),
             counts=np.zeros(_COUNTS_SIZE, np.int64),
             tri_indices=tris,
             edge_indices=edges,
@@ -1119,7 +1202,6 @@ class SelfCollision:
             item_cell=np.zeros((items, 3), np.int64),
             failsafe_pass=np.zeros(v, np.int32),
             failsafe_step=np.ones(v),
-            failsafe_end=np.zeros((v, 3)),
         )
 
     def needs_retry(self) -> bool:
@@ -1152,6 +1234,14 @@ class SelfCollision:
         self.arrays.counts[_EE_COUNT] = 0
         self.arrays.state[_FORCE_REBUILD] = 1.0
         return True
+
+    def take_peak_step(self) -> float:
+        """The longest step [m] of a free vertex that the failsafe was given (before shortening it)
+        since the last call (inf when a position was not finite), and reset it. The caller's
+        blow-up check needs it: the failsafe may stop every vertex of an exploding cloth."""
+        peak = float(self.arrays.state[_PEAK_STEP])
+        self.arrays.state[_PEAK_STEP] = 0.0
+        return peak
 
     def invalidate(self) -> None:
         """Rebuild the pair lists at the next substep (after positions were set from outside)."""

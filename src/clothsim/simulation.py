@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from clothsim.cloth import build_cloth
+from clothsim.cloth import build_cloth, merge_topologies
 from clothsim.colliders import build_colliders
 from clothsim.contact import Contacts
 from clothsim.model import Model, build_model
@@ -31,10 +31,15 @@ class SimulationError(RuntimeError):
     """The simulation became unstable; the message says what to change."""
 
 
-def _pinned_indices(scene: Scene, names: dict[str, list[int]]) -> np.ndarray:
+def _pinned_indices(scene: Scene, topologies, offsets) -> np.ndarray:
+    """Every pinned vertex of the merged cloths: each cloth's `pinned` (its own indices and names,
+    shifted by its offset) and the vertices of the animated pins (of the first cloth)."""
     out: list[int] = []
-    for pin in scene.cloth.pinned + tuple(v for path in scene.pins for v in path.vertices):
-        out.extend(names[pin] if isinstance(pin, str) else [pin])
+    animated = tuple(v for path in scene.pins for v in path.vertices)
+    for k, (spec, topology, offset) in enumerate(zip(scene.cloths, topologies, offsets, strict=True)):
+        names = topology.pin_names()
+        for pin in spec.pinned + (animated if k == 0 else ()):
+            out.extend(int(offset) + i for i in (names[pin] if isinstance(pin, str) else [pin]))
     return np.unique(np.asarray(out, dtype=np.int64))
 
 
@@ -53,14 +58,20 @@ class Simulation:
         frame: frames simulated so far.
         colliders: the colliders (`clothsim.colliders.ColliderSet`), posed for the current substep.
         pin_paths: the animated pins (`clothsim.pins.PinPaths`).
+        self_collision: the cloth's self-collision stage (`clothsim.self_collision.SelfCollision`),
+            run by the solver; disabled when the scene turns it off.
     """
 
     def __init__(self, scene: Scene):
         self.scene = scene.validated()
         sim = self.scene.simulation
-        topology = build_cloth(self.scene.cloth)
+        # Several cloths are one model of concatenated particles: they collide with each other
+        # exactly as a cloth collides with itself.
+        topologies = [build_cloth(spec) for spec in self.scene.cloths]
+        topology = merge_topologies(topologies)
+        offsets = np.cumsum([0] + [t.particle_count for t in topologies])
         dtype = np.float64 if sim.precision is Precision.FLOAT64 else np.float32
-        self.pinned = _pinned_indices(self.scene, topology.pin_names())
+        self.pinned = _pinned_indices(self.scene, topologies, offsets[:-1])
         self.model: Model = build_model(
             topology,
             self.scene.cloth.resolved_material(),
@@ -68,20 +79,24 @@ class Simulation:
             gravity=sim.gravity,
             dtype=dtype,
         )
-        self.pin_paths = build_pin_paths(self.scene.pins, topology.rest_q, topology.pin_names())
+        self.pin_paths = build_pin_paths(self.scene.pins, topology.rest_q, topologies[0].pin_names())
         self.colliders = build_colliders(self.scene.colliders)
         self.contacts = Contacts.allocate(self.colliders, self.model.particle_count)
-        self.solver = make_solver(sim.solver, self.model)
-        self.solver.self_collision = SelfCollision(self.model, enabled=self.scene.cloth.self_collision)
+        self.self_collision = SelfCollision(
+            self.model, colliders=self.colliders, enabled=self.scene.cloth.self_collision
+        )
+        self.solver = make_solver(sim.solver, self.model, self_collision=self.self_collision)
         self.frame_dt = 1.0 / sim.fps
         self.substeps = sim.substeps or self.solver.default_substeps(self.model, self.frame_dt)
         self.state = State(self.model.particle_rest_q.copy(), np.zeros_like(self.model.particle_rest_q))
-        self.state.particle_qd[:] = np.asarray(self.scene.cloth.velocity, dtype)
+        for spec, start, end in zip(self.scene.cloths, offsets[:-1], offsets[1:], strict=True):
+            self.state.particle_qd[start:end] = np.asarray(spec.velocity, dtype)
         self.state.particle_qd[self.pinned] = 0.0
         self.pin_paths.apply(self.state, 0.0, 0.0)
         self._next = self.state.copy()
         self.frame = 0
         self.time = 0.0
+        self._failsafe_speed = 0.0
 
     # ---- current state ---------------------------------------------------------------------
     @property
@@ -119,6 +134,9 @@ class Simulation:
         self.solver.step(self.model, self.state, self._next, self.contacts, dt)
         self.state, self._next = self._next, self.state
         self.time += dt
+        # The fastest motion the self-collision failsafe was given: it may have stopped an
+        # exploding cloth, which must still be reported as a blow-up (`_check_stable`).
+        self._failsafe_speed = max(self._failsafe_speed, self.self_collision.take_peak_step() / dt)
 
     def step_frame(self) -> None:
         """Advance one output frame (`substeps` solver steps).
@@ -134,11 +152,14 @@ class Simulation:
 
     def _check_stable(self) -> None:
         q, qd = self.state.particle_q, self.state.particle_qd
+        failsafe_speed, self._failsafe_speed = self._failsafe_speed, 0.0
         if np.isfinite(q).all() and np.isfinite(qd).all():
             speed = float(np.sqrt(np.max(np.einsum("ij,ij->i", qd, qd))))
-            if speed <= RUNAWAY_SPEED:
+            if speed <= RUNAWAY_SPEED and failsafe_speed <= RUNAWAY_SPEED:
                 return
-            what = f"a particle moves at {speed:.3g} m/s"
+            what = f"a particle moves at {max(speed, failsafe_speed):.3g} m/s"
+            if failsafe_speed > speed:
+                what += " (before the self-collision failsafe stopped it)"
         else:
             what = "positions became NaN"
         raise SimulationError(

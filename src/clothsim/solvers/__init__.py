@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from clothsim.scene import SolverName
+from clothsim.self_collision import SelfCollision
 from clothsim.solvers.base import Solver
 from clothsim.solvers.mass_spring import MassSpringSolver
 from clothsim.solvers.xpbd import XPBDSolver
@@ -15,6 +16,13 @@ SOLVERS: dict[SolverName, type[Solver]] = {
 }
 
 
-def make_solver(name: SolverName | str, model) -> Solver:
-    """The solver called `name` ("xpbd" or "mass-spring"), set up for `model`."""
-    return SOLVERS[SolverName(name)](model)
+def make_solver(name: SolverName | str, model, *, self_collision: SelfCollision | None = None) -> Solver:
+    """The solver called `name` ("xpbd" or "mass-spring"), set up for `model`.
+
+    self_collision: the cloth's self-collision stage (`clothsim.self_collision.SelfCollision`),
+    which the solver runs inside its substep; default none (a disabled one).
+    """
+    solver = SOLVERS[SolverName(name)](model)
+    if self_collision is not None:
+        solver.use_self_collision(self_collision)
+    return solver

@@ -14,6 +14,10 @@ class Solver:
 
     Subclasses implement `step` (predict -> detect contacts -> solve -> resolve contacts ->
     update velocities) and `default_substeps`.
+
+    Attributes:
+        self_collision: the self-collision stage (`clothsim.self_collision.SelfCollision`) that
+            `step` runs inside every substep; a disabled one until `use_self_collision`.
     """
 
     name = "solver"
@@ -25,8 +29,11 @@ class Solver:
         self._gravity = model.gravity.reshape(1, 3).astype(model.dtype)
         # Unsigned copies of index arrays: Numba checks every signed index for wraparound.
         self._tri_indices = model.tri_indices.astype(np.uint32)
-        # Off until the simulation turns it on (`Simulation` sets it from the scene).
         self.self_collision = SelfCollision(model, enabled=False)
+
+    def use_self_collision(self, self_collision: SelfCollision) -> None:
+        """Run `self_collision` (built for this solver's model) inside every substep from now on."""
+        self.self_collision = self_collision
 
     def default_substeps(self, model, frame_dt: float) -> int:
         """Substeps per frame of length frame_dt [s] when the scene does not say."""

@@ -9,28 +9,69 @@ stiffest spring: `default_substeps` picks it from a bound on the highest eigenfr
 A substep: forces -> integrate velocities -> predict positions -> detect contacts -> self-contact ->
 resolve contacts -> self-crossing failsafe (`clothsim.self_collision`) -> velocities of the
 particles that contact moved.
+
+The force stage gathers: every particle sums the forces of its own springs, so each spring is
+evaluated once from each end, the particles run in parallel without colours or atomics, and the
+result does not depend on the thread count. Two layouts of the same springs:
+
+- a grid cloth (`grid_stencil`): six spring directions (di, dj) (stretch x and z, both shear
+  diagonals, bend x and z), each a (V,) row of rest length, stiffness and damping, zero where a
+  particle has no spring that way. The other end of direction s is particle i +- offset[s], so the
+  loop over a chunk of particles reads positions with unit stride and compiles to SIMD (AVX-512
+  on the benchmark machine, ~4x the scalar gather); the same rows serve both ends of a spring
+  (the spring from i - offset is row s at i - offset).
+- any other cloth (`spring_adjacency`): a CSR list of each particle's springs (indices, rest
+  length, stiffness, damping), a scalar gather.
+
+On the grid the forces and the integration run fused, chunk by chunk (`STENCIL_CHUNK`
+particles, whose force sums stay in a small scratch row in cache), in one parallel launch per
+substep; a cloth of one chunk runs serially (a launch costs more than its work). Nothing is
+allocated per substep, and a substep without colliders or self-collision skips those stages.
 """
 
 from __future__ import annotations
 
 import math
+import time
 
+import numba
 import numpy as np
-from numba import njit, prange
+from numba import njit, prange, uint64
 
-from clothsim.constraints import spring_force
+from clothsim.constraints import EPSILON_LENGTH, spring_force
 from clothsim.contact import detect_contacts, resolve_contacts
 from clothsim.self_collision import prevent_self_crossing, solve_self_contacts
 from clothsim.solvers.base import Solver
 from clothsim.solvers.common import FUSED_MULTIPLY_ADD, accumulate_vertex_normals, integrate_and_predict
+from clothsim.solvers.launch import LaunchChooser
 
-__all__ = ["MassSpringSolver", "MASS_SPRING_STABILITY_SAFETY", "spring_adjacency"]
+__all__ = [
+    "MassSpringSolver",
+    "MASS_SPRING_STABILITY_SAFETY",
+    "GRID_DIRECTIONS",
+    "grid_stencil",
+    "spring_adjacency",
+]
 
 MASS_SPRING_STABILITY_SAFETY = 0.8
 """Fraction of the explicit stability limit used by the default substep (1 = on the limit)."""
 
 PARTICLE_CHUNK = 256
-"""Particles per parallel work item of the force stage."""
+"""Particles per parallel work item of the force stage (adjacency layout)."""
+
+STENCIL_CHUNK = 4096
+"""Particles per work item of the grid stencil. Its force sums (48 KiB in float32) stay in L1/L2,
+and a chunk reads the rows two above and below it again: at 512 x 512, 1024-particle chunks
+(two rows) took 1.5x as long as 4096 (measured; 2048 to 16384 are within noise)."""
+
+STENCIL_PARALLEL_CHUNKS = 2
+"""Fewest chunks that the grid stencil runs in parallel: a cloth of one chunk (up to 64 x 64)
+takes some tens of microseconds per substep on one core, and a parallel launch (on a loaded
+machine, the wait for the second thread) costs as much as it saves."""
+
+GRID_DIRECTIONS = ((1, 0), (0, 1), (1, 1), (-1, 1), (2, 0), (0, 2))
+"""Spring directions (di, dj) of a grid cloth (`clothsim.cloth.grid_cloth`): stretch along x and
+z, the two shear diagonals, bend along x and z. Vertex (i, j) has index j * nx + i."""
 
 
 @njit(cache=True, error_model="numpy", fastmath=FUSED_MULTIPLY_ADD)
@@ -120,6 +161,246 @@ def spring_adjacency(particle_count: int, spring_sets) -> tuple[np.ndarray, ...]
     )
 
 
+def grid_stencil(model) -> tuple[np.ndarray, ...] | None:
+    """The model's springs in the grid-stencil layout, or None when they are not a grid's.
+
+    Returns (offsets (6,) uint64, rest, stiffness, damping (6, V) in the model's dtype): the
+    spring of direction s = GRID_DIRECTIONS[s] from particle p goes to p + offsets[s], with the
+    parameters [s, p]; zero stiffness and damping where p has no spring that way (borders). None
+    for a mesh cloth, or when a spring does not join grid neighbours of one of the six directions,
+    or two springs share a direction and particle (then `spring_adjacency` is used).
+    """
+    if model.grid_shape is None:
+        return None
+    nx, nz = model.grid_shape
+    n = model.particle_count
+    indices = np.concatenate([model.spring_indices, model.bend_spring_indices]).astype(np.int64)
+    params = [
+        np.concatenate([model.spring_rest_length, model.bend_spring_rest_length]),
+        np.concatenate([model.spring_stiffness, model.bend_spring_stiffness]),
+        np.concatenate([model.spring_damping, model.bend_spring_damping]),
+    ]
+    # Each spring from the end it leaves in direction +(di, dj), dj > 0 or (dj = 0, di > 0).
+    i, j = indices % nx, indices // nx
+    di, dj = i[:, 1] - i[:, 0], j[:, 1] - j[:, 0]
+    flip = (dj < 0) | ((dj == 0) & (di < 0))
+    start = np.where(flip, indices[:, 1], indices[:, 0])
+    di, dj = np.where(flip, -di, di), np.where(flip, -dj, dj)
+    slot = np.full(len(indices), -1)
+    for s, (a, b) in enumerate(GRID_DIRECTIONS):
+        slot[(di == a) & (dj == b)] = s
+    if (slot < 0).any():
+        return None
+    key = slot * n + start
+    if len(np.unique(key)) != len(key):
+        return None
+    out = [np.zeros((len(GRID_DIRECTIONS), n), model.dtype) for _ in params]
+    for array, values in zip(out, params, strict=True):
+        array.reshape(-1)[key] = values
+    offsets = np.asarray([a + b * nx for a, b in GRID_DIRECTIONS], np.uint64)
+    return (offsets, *out)
+
+
+@njit(cache=True, error_model="numpy", fastmath=FUSED_MULTIPLY_ADD, inline="always")
+def _gather_direction(qf, qdf, rest, stiffness, damping, acc, chunk, first, last, forward, offset):
+    """Add to acc the forces on particles first:last of one direction's springs (`spring_force`,
+    Provot 1995: f d with f = (k (L - rest) L + c d . (v_j - v_i)) / L^2, d = x_j - x_i).
+
+    qf, qdf: positions and velocities flattened to (3 V,); acc: (3 * STENCIL_CHUNK,) force sums
+    of the chunk starting at particle `chunk`. forward: the other end is i + offset and the
+    parameters are row[i]; else the other end is i - offset and the parameters are row[i - offset]
+    (the same spring seen from its far end). Unsigned indices and unit strides: no wraparound
+    checks, so the loop compiles to SIMD.
+    """
+    zero = qf.dtype.type(0.0)
+    tiny = qf.dtype.type(EPSILON_LENGTH * EPSILON_LENGTH)
+    one, two, three = uint64(1), uint64(2), uint64(3)
+    up = offset if forward else uint64(0)
+    down = uint64(0) if forward else offset
+    for t in range(uint64(last - first)):
+        i = uint64(first) + t
+        p = i - down
+        a = three * i
+        b = three * (i + up - down)
+        c = three * (i - uint64(chunk))
+        dx = qf[b] - qf[a]
+        dy = qf[b + one] - qf[a + one]
+        dz = qf[b + two] - qf[a + two]
+        ux = qdf[b] - qdf[a]
+        uy = qdf[b + one] - qdf[a + one]
+        uz = qdf[b + two] - qdf[a + two]
+        length2 = dx * dx + dy * dy + dz * dz
+        length = math.sqrt(length2)
+        f = (
+            stiffness[p] * (length - rest[p]) * length + damping[p] * (dx * ux + dy * uy + dz * uz)
+        ) / length2
+        f = f if length2 >= tiny else zero  # coincident ends: no direction, no force
+        acc[c] += f * dx
+        acc[c + one] += f * dy
+        acc[c + two] += f * dz
+
+
+@njit(cache=True, error_model="numpy", fastmath=FUSED_MULTIPLY_ADD)
+def _stencil_chunk(
+    q,
+    qd,
+    inv_mass,
+    gravity,
+    normals,
+    drag,
+    dt,
+    offsets,
+    rest,
+    stiffness,
+    damping,
+    acc,
+    start,
+    end,
+    q_out,
+    qd_out,
+):
+    """Forces and semi-implicit Euler for particles start:end (one chunk): the grid layout of
+    `spring_accelerations` followed by `integrate_and_predict`, with the same arithmetic."""
+    n = uint64(q.shape[0])
+    qf = q.reshape(q.size)
+    qdf = qd.reshape(qd.size)
+    zero = q.dtype.type(0.0)
+    for t in range(3 * (end - start)):
+        acc[t] = zero
+    for s in range(offsets.shape[0]):
+        o = offsets[s]
+        if o < n:
+            # forward: i + o < n; backward: i >= o
+            _gather_direction(
+                qf,
+                qdf,
+                rest[s],
+                stiffness[s],
+                damping[s],
+                acc,
+                start,
+                start,
+                min(uint64(end), n - o),
+                True,
+                o,
+            )
+            _gather_direction(
+                qf, qdf, rest[s], stiffness[s], damping[s], acc, start, max(uint64(start), o), end, False, o
+            )
+    real = q.dtype.type
+    dt_r = real(dt)
+    keep = real(1.0 - math.exp(-drag * dt))
+    g0, g1, g2 = gravity[0, 0], gravity[0, 1], gravity[0, 2]
+    for i in range(start, end):
+        c = 3 * (i - start)
+        v0, v1, v2 = qd[i, 0], qd[i, 1], qd[i, 2]
+        w = inv_mass[i]
+        if w != 0.0:  # pinned particles are kinematic: they keep their velocity (clothsim.pins)
+            v0 += dt_r * (acc[c] * w + g0)
+            v1 += dt_r * (acc[c + 1] * w + g1)
+            v2 += dt_r * (acc[c + 2] * w + g2)
+            if drag > 0.0:  # as in `integrate_and_predict`: v_n *= exp(-drag dt)
+                n0, n1, n2 = normals[i, 0], normals[i, 1], normals[i, 2]
+                nn = n0 * n0 + n1 * n1 + n2 * n2
+                if nn > EPSILON_LENGTH**4:
+                    vn = keep * (v0 * n0 + v1 * n1 + v2 * n2) / nn
+                    v0 -= vn * n0
+                    v1 -= vn * n1
+                    v2 -= vn * n2
+        qd_out[i, 0], qd_out[i, 1], qd_out[i, 2] = v0, v1, v2
+        q_out[i, 0] = q[i, 0] + dt_r * v0
+        q_out[i, 1] = q[i, 1] + dt_r * v1
+        q_out[i, 2] = q[i, 2] + dt_r * v2
+
+
+@njit(cache=True, parallel=True)
+def _stencil_parallel(
+    q, qd, inv_mass, gravity, normals, drag, dt, offsets, rest, stiffness, damping, scratch, q_out, qd_out
+):
+    n = q.shape[0]
+    for chunk in prange(scratch.shape[0]):
+        _stencil_chunk(
+            q,
+            qd,
+            inv_mass,
+            gravity,
+            normals,
+            drag,
+            dt,
+            offsets,
+            rest,
+            stiffness,
+            damping,
+            scratch[chunk],
+            chunk * STENCIL_CHUNK,
+            min(n, (chunk + 1) * STENCIL_CHUNK),
+            q_out,
+            qd_out,
+        )
+
+
+@njit(cache=True)
+def stencil_forces_and_predict(
+    q,
+    qd,
+    inv_mass,
+    gravity,
+    normals,
+    drag,
+    dt,
+    offsets,
+    rest,
+    stiffness,
+    damping,
+    scratch,
+    q_out,
+    qd_out,
+    parallel,
+):
+    """Spring forces, gravity, drag and the semi-implicit Euler prediction of a grid cloth into
+    (q_out, qd_out), fused chunk by chunk; scratch (chunks, 3 * STENCIL_CHUNK) holds the force
+    sums. normals (V, 3) are read only when drag > 0 [1/s]. The chunks run in parallel when
+    `parallel` is true, else one after the other: the same arithmetic, so the same result."""
+    n = q.shape[0]
+    if not parallel:
+        for chunk in range(scratch.shape[0]):
+            _stencil_chunk(
+                q,
+                qd,
+                inv_mass,
+                gravity,
+                normals,
+                drag,
+                dt,
+                offsets,
+                rest,
+                stiffness,
+                damping,
+                scratch[chunk],
+                chunk * STENCIL_CHUNK,
+                min(n, (chunk + 1) * STENCIL_CHUNK),
+                q_out,
+                qd_out,
+            )
+    else:
+        _stencil_parallel(
+            q,
+            qd,
+            inv_mass,
+            gravity,
+            normals,
+            drag,
+            dt,
+            offsets,
+            rest,
+            stiffness,
+            damping,
+            scratch,
+            q_out,
+            qd_out,
+        )
+
+
 @njit(cache=True)
 def mass_spring_substep(
     q,
@@ -139,51 +420,88 @@ def mass_spring_substep(
     adjacency_rest,
     adjacency_stiffness,
     adjacency_damping,
+    stencil_offsets,
+    stencil_rest,
+    stencil_stiffness,
+    stencil_damping,
+    stencil_scratch,
     colliders,
     contact_particle,
     contact_collider,
     contact_count,
     self_collision,
+    parallel,
     dt,
 ):
-    """One semi-implicit Euler substep from (q, qd) to (q_out, qd_out)."""
-    spring_accelerations(
-        q,
-        qd,
-        inv_mass,
-        gravity,
-        adjacency_offsets,
-        adjacency,
-        adjacency_rest,
-        adjacency_stiffness,
-        adjacency_damping,
-        accel,
-    )
+    """One semi-implicit Euler substep from (q, qd) to (q_out, qd_out).
+
+    The forces come from the grid stencil when stencil_scratch has rows (`grid_stencil`), else
+    from the adjacency lists (`spring_adjacency`); the other layout's arrays are then empty.
+    parallel: run the grid stencil's chunks on all threads (`LaunchChooser`).
+    """
     if drag > 0.0:
         accumulate_vertex_normals(q, tri_indices, normals)
-    integrate_and_predict(q, qd, accel, inv_mass, normals, drag, dt, q_out, qd_out)
-    detect_contacts(
-        colliders,
-        q,
-        q_out,
-        thickness,
-        contact_particle,
-        contact_collider,
-        contact_count,
-    )
+    if stencil_scratch.shape[0] > 0:
+        stencil_forces_and_predict(
+            q,
+            qd,
+            inv_mass,
+            gravity,
+            normals,
+            drag,
+            dt,
+            stencil_offsets,
+            stencil_rest,
+            stencil_stiffness,
+            stencil_damping,
+            stencil_scratch,
+            q_out,
+            qd_out,
+            parallel,
+        )
+    else:
+        spring_accelerations(
+            q,
+            qd,
+            inv_mass,
+            gravity,
+            adjacency_offsets,
+            adjacency,
+            adjacency_rest,
+            adjacency_stiffness,
+            adjacency_damping,
+            accel,
+        )
+        integrate_and_predict(q, qd, accel, inv_mass, normals, drag, dt, q_out, qd_out)
+    has_colliders = colliders.kind.shape[0] > 0
+    if has_colliders:
+        detect_contacts(
+            colliders,
+            q,
+            q_out,
+            thickness,
+            contact_particle,
+            contact_collider,
+            contact_count,
+        )
+    else:
+        contact_count[0] = 0
+    if not has_colliders and self_collision.enabled[0] == 0:
+        return  # nothing moves a particle after the prediction
     touched[:] = 0
     lists_ok = solve_self_contacts(q, q_out, inv_mass, touched, self_collision)
-    resolve_contacts(
-        colliders,
-        q,
-        q_out,
-        inv_mass,
-        thickness,
-        contact_particle,
-        contact_collider,
-        contact_count,
-        touched,
-    )
+    if has_colliders:
+        resolve_contacts(
+            colliders,
+            q,
+            q_out,
+            inv_mass,
+            thickness,
+            contact_particle,
+            contact_collider,
+            contact_count,
+            touched,
+        )
     if lists_ok:
         prevent_self_crossing(q, q_out, inv_mass, touched, self_collision)
     # The contact response is an impulse: the velocity of a moved particle is its displacement / dt.
@@ -222,33 +540,52 @@ class MassSpringSolver(Solver):
 
     name = "mass-spring"
 
-    def __init__(self, model):
+    def __init__(self, model, *, layout: str = "auto"):
+        """layout: "auto" (the grid stencil for a grid cloth, else adjacency lists), "stencil" or
+        "adjacency" (both give the same forces up to the order of the float sums)."""
         super().__init__(model)
-        self._accel = np.zeros((model.particle_count, 3), model.dtype)
-        self._adjacency = spring_adjacency(
-            model.particle_count,
-            [
-                (
-                    model.spring_indices,
-                    model.spring_rest_length,
-                    model.spring_stiffness,
-                    model.spring_damping,
-                ),
-                (
-                    model.bend_spring_indices,
-                    model.bend_spring_rest_length,
-                    model.bend_spring_stiffness,
-                    model.bend_spring_damping,
-                ),
-            ],
-        )
+        dtype = model.dtype
+        springs = [
+            (model.spring_indices, model.spring_rest_length, model.spring_stiffness, model.spring_damping),
+            (
+                model.bend_spring_indices,
+                model.bend_spring_rest_length,
+                model.bend_spring_stiffness,
+                model.bend_spring_damping,
+            ),
+        ]
+        stencil = None if layout == "adjacency" else grid_stencil(model)
+        if stencil is None and layout == "stencil":
+            raise ValueError("the grid stencil needs a grid cloth with grid springs")
+        n = model.particle_count
+        if stencil is not None:
+            self.layout = "stencil"
+            self._stencil = stencil
+            chunks = (n + STENCIL_CHUNK - 1) // STENCIL_CHUNK
+            self._scratch = np.zeros((chunks, 3 * STENCIL_CHUNK), dtype)
+            empty = np.zeros(0, dtype)
+            self._adjacency = (np.zeros(1, np.int64), np.zeros(0, np.uint32), empty, empty, empty)
+            self._accel = np.zeros((0, 3), dtype)
+        else:
+            self.layout = "adjacency"
+            empty = np.zeros((len(GRID_DIRECTIONS), 0), dtype)
+            self._stencil = (np.zeros(0, np.uint64), empty, empty, empty)
+            self._scratch = np.zeros((0, 3 * STENCIL_CHUNK), dtype)
+            self._adjacency = spring_adjacency(n, springs)
+            self._accel = np.zeros((n, 3), dtype)
+        self._drag = float(model.drag)
+        self._thickness = float(model.thickness)
+        self._entry_key = None
+        self._entry = None
+        chunks = self._scratch.shape[0]
+        self.launch = LaunchChooser(enabled=chunks >= STENCIL_PARALLEL_CHUNKS and numba.get_num_threads() > 1)
 
     def default_substeps(self, model, frame_dt: float) -> int:
         dt = MASS_SPRING_STABILITY_SAFETY * stable_time_step(model)
         return max(1, math.ceil(frame_dt / dt - 1e-9)) if math.isfinite(dt) else 1
 
     def step(self, model, state_in, state_out, contacts, dt: float) -> None:
-        mass_spring_substep(
+        args = (
             state_in.particle_q,
             state_in.particle_qd,
             state_out.particle_q,
@@ -259,15 +596,47 @@ class MassSpringSolver(Solver):
             model.particle_inv_mass,
             self._tri_indices,
             self._gravity,
-            model.drag,
-            model.thickness,
+            self._drag,
+            self._thickness,
             *self._adjacency,
+            *self._stencil,
+            self._scratch,
             contacts.colliders.arrays,
             contacts.contact_particle,
             contacts.contact_collider,
             contacts.contact_count,
             self.self_collision.arrays,
-            dt,
+            parallel := self.launch.choose(),
+            float(dt),
         )
+        started = time.perf_counter()
+        self._compiled_substep(args, (contacts.colliders.arrays, self.self_collision.arrays))(*args)
+        self.launch.record(parallel, time.perf_counter() - started)
         if self.self_collision.needs_retry():  # the pair buffers were grown: run the substep again
             self.step(model, state_in, state_out, contacts, dt)
+
+    def _compiled_substep(self, args, tuples):
+        """The compiled `mass_spring_substep` for these arguments' types; tuples: the collider and
+        self-collision arrays among them.
+
+        Numba's dispatcher types every argument on every call, and the collider and
+        self-collision namedtuples have dozens of fields: calling the compiled entry point
+        directly saves ~8 us per substep (measured: 29 -> 21 us for a 32 x 32 cloth, a third of
+        its substep). The argument types change only when one of those namedtuples is replaced
+        (buffers grown) or a state array is swapped for one of another type, so the entry point
+        is looked up again only then.
+        """
+        arrays = tuple((a.dtype, a.ndim, a.flags.c_contiguous, a.flags.writeable) for a in args[:8])
+        cached = self._entry_key
+        if (
+            cached is None
+            or cached[0][0] is not tuples[0]
+            or cached[0][1] is not tuples[1]
+            or cached[1] != arrays
+        ):
+            types = tuple(mass_spring_substep.typeof_pyval(a) for a in args)
+            if types not in mass_spring_substep.overloads:
+                mass_spring_substep.compile(types)
+            self._entry = mass_spring_substep.overloads[types].entry_point
+            self._entry_key = (tuples, arrays)  # holds the tuples: `is` cannot match a new one
+        return self._entry

@@ -20,15 +20,28 @@ is left of it on the sphere. Spring strain on the lecture's scene at 64x64 after
 (99th percentile, maximum): 20 substeps per frame and one sweep 9.4 %, 13.7 %; 30 and two sweeps
 (the default) 3.4 %, 6.8 %; 40 and two 2.4 %, 6.4 %; silk, denim and leather at the default
 3.8-3.9 %, 7.3-7.5 %. A second sweep costs far less than more substeps (no prediction, bending or
-contact) and does about as much; bending, the dearest stage, is soft (at 64x64 its alpha~
-exceeds grad C^T M^-1 grad C ten times for leather and two hundred times for silk: the compliant
-limit of eq. 18) and gets one sweep per substep.
+contact) and does about as much; bending is soft (at 64x64 its alpha~ exceeds
+grad C^T M^-1 grad C ten times for leather and two hundred times for silk: the compliant limit of
+eq. 18) and gets one sweep per substep.
+
+What limits the stretch. A Gauss-Seidel sweep carries a correction about one spring further, so
+the cloth's stop on impact spreads at c ~ sweeps x substep rate x spacing (2 x 900/s x 1.6 cm =
+29 m/s at 64x64), far below the fabric's wave speed (sqrt(E / rho) ~ 80 m/s for cotton); the
+outer cloth, still falling at v ~ 3 m/s, stretches the cloth that has stopped by about v / c, and
+static friction on the sphere keeps that stretch after the impact (measured: the largest strains
+sit on the sphere's top and do not change from 0.6 s to 4 s). At a finer spacing c drops with it:
+at 128x128 and the default substeps the 99th percentile is 7.3 %, against 3.2 % at 64x64. Strain
+limiting along the grid lines over 4, 16 and 64 springs (unilateral distance constraints, tried)
+brought 128x128 to 5.1 % at twice the cost of the distance sweeps; a hierarchical or global
+stretch solve is what would remove it.
 """
 
 from __future__ import annotations
 
 import math
+import time
 
+import numba
 import numpy as np
 from numba import njit, prange
 
@@ -48,6 +61,7 @@ from clothsim.solvers.common import (
     integrate_and_predict,
     velocities_from_positions,
 )
+from clothsim.solvers.launch import LaunchChooser
 
 __all__ = [
     "XPBDSolver",
@@ -74,8 +88,9 @@ PARALLEL_MIN_DISTANCE = 4096
 """A colour with fewer distance constraints runs on the calling thread: its work (~10 ns per
 constraint) would not pay for a parallel launch (~10 us on two threads, more on a busy machine)."""
 
-PARALLEL_MIN_BENDING = 1024
-"""The same for dihedral constraints (~40 ns each)."""
+PARALLEL_MIN_BENDING = 2048
+"""The same for bending constraints (~7 ns each for a flat hinge's quadratic constraint, ~40 ns
+for a dihedral one)."""
 
 
 @njit(cache=True, error_model="numpy", fastmath=FUSED_MULTIPLY_ADD)
@@ -412,6 +427,8 @@ class XPBDSolver(Solver):
 
     Attributes:
         stretch_iterations: Gauss-Seidel sweeps over the distance constraints per substep.
+        launch: runs each substep on all of Numba's threads or on one, whichever is faster now
+            (`clothsim.solvers.launch.LaunchChooser`).
     """
 
     name = "xpbd"
@@ -424,11 +441,27 @@ class XPBDSolver(Solver):
         self._bend_indices = model.bend_indices.astype(np.uint32)
         self._bend_cos_rest = np.cos(model.bend_rest_angle).astype(model.dtype)
         self._bend_sin_rest = np.sin(model.bend_rest_angle).astype(model.dtype)
+        self._threads = numba.get_num_threads()
+        self.launch = LaunchChooser(enabled=self._threads > 1)
 
     def default_substeps(self, model, frame_dt: float) -> int:
         return max(1, math.ceil(XPBD_SUBSTEP_RATE * frame_dt - 1e-9))
 
     def step(self, model, state_in, state_out, contacts, dt: float) -> None:
+        parallel = self.launch.choose()
+        if not parallel:
+            numba.set_num_threads(1)
+        started = time.perf_counter()
+        try:
+            self._substep(model, state_in, state_out, contacts, dt)
+        finally:
+            if not parallel:
+                numba.set_num_threads(self._threads)
+        self.launch.record(parallel, time.perf_counter() - started)
+        if self.self_collision.needs_retry():  # the pair buffers were grown: run the substep again
+            self.step(model, state_in, state_out, contacts, dt)
+
+    def _substep(self, model, state_in, state_out, contacts, dt: float) -> None:
         xpbd_substep(
             state_in.particle_q,
             state_in.particle_qd,
@@ -463,5 +496,3 @@ class XPBDSolver(Solver):
             self.self_collision.arrays,
             dt,
         )
-        if self.self_collision.needs_retry():  # the pair buffers were grown: run the substep again
-            self.step(model, state_in, state_out, contacts, dt)
