@@ -185,7 +185,7 @@ def simulate(scene: Scene, out: str | None, *, quiet: bool, video: bool = False,
     videos = "".join(f", {p}" for p in recorder.targets) if recorder else ""
     print(
         f"clothsim: {total} frames ({sim.time:.2f} s simulated) in {wall:.2f} s, "
-        f"{sim.realtime_factor(wall):.1f}x real time -> {out_dir}{videos}"
+        f"{sim.realtime_factor(wall):.2g}x real time -> {out_dir}{videos}"
     )
     return EXIT_OK
 
