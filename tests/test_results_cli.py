@@ -122,6 +122,7 @@ def test_cli_overrides_reach_the_result(tmp_path):
         "mass-spring",
         "--substeps",
         "400",
+        "--no-self-collision",
         "--out",
         str(tmp_path / "r"),
         "--quiet",
@@ -131,6 +132,7 @@ def test_cli_overrides_reach_the_result(tmp_path):
     scene = result.scene
     assert scene.cloth.resolution == (8, 6)
     assert scene.simulation.solver is SolverName.MASS_SPRING and scene.simulation.substeps == 400
+    assert scene.cloth.self_collision is False  # on by default
     assert result.frame_count == 4
 
 

@@ -104,7 +104,11 @@ def apply_overrides(scene: Scene, args: argparse.Namespace) -> Scene:
             raise CommandError("--resolution applies to a grid cloth; this scene's cloth is a mesh")
         res = args.resolution
         cloth = replace(cloth, resolution=(res[0], res[-1]))
-    return replace(scene, simulation=sim, cloth=cloth).validated()
+    extra = scene.extra_cloths
+    if getattr(args, "no_self_collision", False):
+        cloth = replace(cloth, self_collision=False)
+        extra = tuple(replace(c, self_collision=False) for c in extra)
+    return replace(scene, simulation=sim, cloth=cloth, extra_cloths=extra).validated()
 
 
 def _add_simulation_options(p: argparse.ArgumentParser) -> None:
@@ -118,6 +122,11 @@ def _add_simulation_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--solver", choices=[s.value for s in SolverName], help="solver")
     p.add_argument("--substeps", type=_positive_int, metavar="N", help="solver steps per frame")
     p.add_argument("--precision", choices=[p.value for p in Precision], help="state precision")
+    p.add_argument(
+        "--no-self-collision",
+        action="store_true",
+        help="turn self-collision off (faster; the cloth may pass through itself)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
