@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import time
+
+import numba
 import numpy as np
 
 from clothsim.self_collision import SelfCollision
+from clothsim.solvers.launch import LaunchChooser
 
 __all__ = ["Solver"]
 
@@ -12,12 +16,16 @@ __all__ = ["Solver"]
 class Solver:
     """A cloth solver: advances a State by one substep.
 
-    Subclasses implement `step` (predict -> detect contacts -> solve -> resolve contacts ->
-    update velocities) and `default_substeps`.
+    Subclasses implement `_substep` (predict -> detect contacts -> solve -> resolve contacts ->
+    update velocities, in compiled code) and `default_substeps`; `step` runs `_substep` on all of
+    Numba's threads or on one, whichever is faster now (`launch`), and repeats it when the
+    self-collision buffers had to grow.
 
     Attributes:
         self_collision: the self-collision stage (`clothsim.self_collision.SelfCollision`) that
             `step` runs inside every substep; a disabled one until `use_self_collision`.
+        launch: the choice between parallel and serial substeps
+            (`clothsim.solvers.launch.LaunchChooser`).
     """
 
     name = "solver"
@@ -30,6 +38,8 @@ class Solver:
         # Unsigned copies of index arrays: Numba checks every signed index for wraparound.
         self._tri_indices = model.tri_indices.astype(np.uint32)
         self.self_collision = SelfCollision(model, enabled=False)
+        self._threads = numba.get_num_threads()
+        self.launch = LaunchChooser(enabled=self._threads > 1)
 
     def use_self_collision(self, self_collision: SelfCollision) -> None:
         """Run `self_collision` (built for this solver's model) inside every substep from now on."""
@@ -41,4 +51,19 @@ class Solver:
 
     def step(self, model, state_in, state_out, contacts, dt: float) -> None:
         """Advance state_in by dt [s] into state_out (the caller swaps them)."""
+        parallel = self.launch.choose()
+        if not parallel:
+            numba.set_num_threads(1)
+        started = time.perf_counter()
+        try:
+            self._substep(model, state_in, state_out, contacts, dt)
+        finally:
+            if not parallel:
+                numba.set_num_threads(self._threads)
+        self.launch.record(parallel, time.perf_counter() - started)
+        if self.self_collision.needs_retry():  # the pair buffers were grown: run the substep again
+            self.step(model, state_in, state_out, contacts, dt)
+
+    def _substep(self, model, state_in, state_out, contacts, dt: float) -> None:
+        """One substep from state_in into state_out, on the current number of Numba threads."""
         raise NotImplementedError

@@ -32,9 +32,7 @@ allocated per substep, and a substep without colliders or self-collision skips t
 from __future__ import annotations
 
 import math
-import time
 
-import numba
 import numpy as np
 from numba import njit, prange, uint64
 
@@ -43,7 +41,6 @@ from clothsim.contact import detect_contacts, resolve_contacts
 from clothsim.self_collision import prevent_self_crossing, solve_self_contacts
 from clothsim.solvers.base import Solver
 from clothsim.solvers.common import FUSED_MULTIPLY_ADD, accumulate_vertex_normals, integrate_and_predict
-from clothsim.solvers.launch import LaunchChooser
 
 __all__ = [
     "MassSpringSolver",
@@ -65,9 +62,10 @@ and a chunk reads the rows two above and below it again: at 512 x 512, 1024-part
 (two rows) took 1.5x as long as 4096 (measured; 2048 to 16384 are within noise)."""
 
 STENCIL_PARALLEL_CHUNKS = 2
-"""Fewest chunks that the grid stencil runs in parallel: a cloth of one chunk (up to 64 x 64)
-takes some tens of microseconds per substep on one core, and a parallel launch (on a loaded
-machine, the wait for the second thread) costs as much as it saves."""
+"""Fewest stencil chunks for which the grid solver tries parallel substeps at all
+(`clothsim.solvers.launch.LaunchChooser`): a cloth of one chunk (up to 64 x 64) takes some tens
+of microseconds per substep on one core, and a parallel launch (on a loaded machine, the wait for
+the second thread) costs as much as it saves."""
 
 GRID_DIRECTIONS = ((1, 0), (0, 1), (1, 1), (-1, 1), (2, 0), (0, 2))
 """Spring directions (di, dj) of a grid cloth (`clothsim.cloth.grid_cloth`): stretch along x and
@@ -314,9 +312,14 @@ def _stencil_chunk(
 
 
 @njit(cache=True, parallel=True)
-def _stencil_parallel(
+def stencil_forces_and_predict(
     q, qd, inv_mass, gravity, normals, drag, dt, offsets, rest, stiffness, damping, scratch, q_out, qd_out
 ):
+    """Spring forces, gravity, drag and the semi-implicit Euler prediction of a grid cloth into
+    (q_out, qd_out), fused chunk by chunk (the chunks in parallel); scratch
+    (chunks, 3 * STENCIL_CHUNK) holds the force sums. normals (V, 3) are read only when
+    drag > 0 [1/s]. A chunk's arithmetic does not depend on the thread that runs it, so the
+    result does not depend on the number of threads."""
     n = q.shape[0]
     for chunk in prange(scratch.shape[0]):
         _stencil_chunk(
@@ -334,68 +337,6 @@ def _stencil_parallel(
             scratch[chunk],
             chunk * STENCIL_CHUNK,
             min(n, (chunk + 1) * STENCIL_CHUNK),
-            q_out,
-            qd_out,
-        )
-
-
-@njit(cache=True)
-def stencil_forces_and_predict(
-    q,
-    qd,
-    inv_mass,
-    gravity,
-    normals,
-    drag,
-    dt,
-    offsets,
-    rest,
-    stiffness,
-    damping,
-    scratch,
-    q_out,
-    qd_out,
-    parallel,
-):
-    """Spring forces, gravity, drag and the semi-implicit Euler prediction of a grid cloth into
-    (q_out, qd_out), fused chunk by chunk; scratch (chunks, 3 * STENCIL_CHUNK) holds the force
-    sums. normals (V, 3) are read only when drag > 0 [1/s]. The chunks run in parallel when
-    `parallel` is true, else one after the other: the same arithmetic, so the same result."""
-    n = q.shape[0]
-    if not parallel:
-        for chunk in range(scratch.shape[0]):
-            _stencil_chunk(
-                q,
-                qd,
-                inv_mass,
-                gravity,
-                normals,
-                drag,
-                dt,
-                offsets,
-                rest,
-                stiffness,
-                damping,
-                scratch[chunk],
-                chunk * STENCIL_CHUNK,
-                min(n, (chunk + 1) * STENCIL_CHUNK),
-                q_out,
-                qd_out,
-            )
-    else:
-        _stencil_parallel(
-            q,
-            qd,
-            inv_mass,
-            gravity,
-            normals,
-            drag,
-            dt,
-            offsets,
-            rest,
-            stiffness,
-            damping,
-            scratch,
             q_out,
             qd_out,
         )
@@ -430,14 +371,12 @@ def mass_spring_substep(
     contact_collider,
     contact_count,
     self_collision,
-    parallel,
     dt,
 ):
     """One semi-implicit Euler substep from (q, qd) to (q_out, qd_out).
 
     The forces come from the grid stencil when stencil_scratch has rows (`grid_stencil`), else
     from the adjacency lists (`spring_adjacency`); the other layout's arrays are then empty.
-    parallel: run the grid stencil's chunks on all threads (`LaunchChooser`).
     """
     if drag > 0.0:
         accumulate_vertex_normals(q, tri_indices, normals)
@@ -457,7 +396,6 @@ def mass_spring_substep(
             stencil_scratch,
             q_out,
             qd_out,
-            parallel,
         )
     else:
         spring_accelerations(
@@ -578,13 +516,13 @@ class MassSpringSolver(Solver):
         self._entry_key = None
         self._entry = None
         chunks = self._scratch.shape[0]
-        self.launch = LaunchChooser(enabled=chunks >= STENCIL_PARALLEL_CHUNKS and numba.get_num_threads() > 1)
+        self.launch.enabled = self.launch.enabled and chunks >= STENCIL_PARALLEL_CHUNKS
 
     def default_substeps(self, model, frame_dt: float) -> int:
         dt = MASS_SPRING_STABILITY_SAFETY * stable_time_step(model)
         return max(1, math.ceil(frame_dt / dt - 1e-9)) if math.isfinite(dt) else 1
 
-    def step(self, model, state_in, state_out, contacts, dt: float) -> None:
+    def _substep(self, model, state_in, state_out, contacts, dt: float) -> None:
         args = (
             state_in.particle_q,
             state_in.particle_qd,
@@ -606,14 +544,9 @@ class MassSpringSolver(Solver):
             contacts.contact_collider,
             contacts.contact_count,
             self.self_collision.arrays,
-            parallel := self.launch.choose(),
             float(dt),
         )
-        started = time.perf_counter()
         self._compiled_substep(args, (contacts.colliders.arrays, self.self_collision.arrays))(*args)
-        self.launch.record(parallel, time.perf_counter() - started)
-        if self.self_collision.needs_retry():  # the pair buffers were grown: run the substep again
-            self.step(model, state_in, state_out, contacts, dt)
 
     def _compiled_substep(self, args, tuples):
         """The compiled `mass_spring_substep` for these arguments' types; tuples: the collider and

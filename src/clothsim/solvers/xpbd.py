@@ -39,9 +39,7 @@ stretch solve is what would remove it.
 from __future__ import annotations
 
 import math
-import time
 
-import numba
 import numpy as np
 from numba import njit, prange
 
@@ -61,7 +59,6 @@ from clothsim.solvers.common import (
     integrate_and_predict,
     velocities_from_positions,
 )
-from clothsim.solvers.launch import LaunchChooser
 
 __all__ = [
     "XPBDSolver",
@@ -427,8 +424,6 @@ class XPBDSolver(Solver):
 
     Attributes:
         stretch_iterations: Gauss-Seidel sweeps over the distance constraints per substep.
-        launch: runs each substep on all of Numba's threads or on one, whichever is faster now
-            (`clothsim.solvers.launch.LaunchChooser`).
     """
 
     name = "xpbd"
@@ -441,25 +436,9 @@ class XPBDSolver(Solver):
         self._bend_indices = model.bend_indices.astype(np.uint32)
         self._bend_cos_rest = np.cos(model.bend_rest_angle).astype(model.dtype)
         self._bend_sin_rest = np.sin(model.bend_rest_angle).astype(model.dtype)
-        self._threads = numba.get_num_threads()
-        self.launch = LaunchChooser(enabled=self._threads > 1)
 
     def default_substeps(self, model, frame_dt: float) -> int:
         return max(1, math.ceil(XPBD_SUBSTEP_RATE * frame_dt - 1e-9))
-
-    def step(self, model, state_in, state_out, contacts, dt: float) -> None:
-        parallel = self.launch.choose()
-        if not parallel:
-            numba.set_num_threads(1)
-        started = time.perf_counter()
-        try:
-            self._substep(model, state_in, state_out, contacts, dt)
-        finally:
-            if not parallel:
-                numba.set_num_threads(self._threads)
-        self.launch.record(parallel, time.perf_counter() - started)
-        if self.self_collision.needs_retry():  # the pair buffers were grown: run the substep again
-            self.step(model, state_in, state_out, contacts, dt)
 
     def _substep(self, model, state_in, state_out, contacts, dt: float) -> None:
         xpbd_substep(
