@@ -13,6 +13,7 @@ __all__ = [
     "vertex_normals",
     "integrate_and_predict",
     "velocities_from_positions",
+    "drag_normal_velocity",
     "FUSED_MULTIPLY_ADD",
 ]
 
@@ -62,6 +63,21 @@ def vertex_normals(q, tri_indices, normals):
             normals[i, 2] *= inv
 
 
+@njit(cache=True, inline="always")
+def drag_normal_velocity(v0, v1, v2, normals, i, keep):
+    """Air drag on particle i's velocity: its component along the vertex normal normals[i] (of any
+    length) shrinks by the fraction keep = 1 - exp(-drag dt) (v_n *= exp(-drag dt),
+    unconditionally stable); unchanged where the normal is degenerate."""
+    n0, n1, n2 = normals[i, 0], normals[i, 1], normals[i, 2]
+    nn = n0 * n0 + n1 * n1 + n2 * n2
+    if nn > EPSILON_LENGTH**4:
+        vn = keep * (v0 * n0 + v1 * n1 + v2 * n2) / nn
+        v0 -= vn * n0
+        v1 -= vn * n1
+        v2 -= vn * n2
+    return v0, v1, v2
+
+
 @njit(cache=True, parallel=True, fastmath=FUSED_MULTIPLY_ADD)
 def integrate_and_predict(q, qd, accel, inv_mass, normals, drag, dt, q_out, qd_out):
     """Semi-implicit Euler prediction: qd_out = qd + dt * accel with air drag on the component
@@ -89,13 +105,7 @@ def integrate_and_predict(q, qd, accel, inv_mass, normals, drag, dt, q_out, qd_o
                 v1 += dt_r * accel[0, 1]
                 v2 += dt_r * accel[0, 2]
             if drag > 0.0:
-                n0, n1, n2 = normals[i, 0], normals[i, 1], normals[i, 2]
-                nn = n0 * n0 + n1 * n1 + n2 * n2
-                if nn > EPSILON_LENGTH**4:
-                    vn = keep * (v0 * n0 + v1 * n1 + v2 * n2) / nn
-                    v0 -= vn * n0
-                    v1 -= vn * n1
-                    v2 -= vn * n2
+                v0, v1, v2 = drag_normal_velocity(v0, v1, v2, normals, i, keep)
         qd_out[i, 0], qd_out[i, 1], qd_out[i, 2] = v0, v1, v2
         q_out[i, 0] = q[i, 0] + dt_r * v0
         q_out[i, 1] = q[i, 1] + dt_r * v1

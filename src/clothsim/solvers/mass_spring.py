@@ -40,7 +40,12 @@ from clothsim.constraints import EPSILON_LENGTH, spring_force
 from clothsim.contact import detect_contacts, resolve_contacts
 from clothsim.self_collision import prevent_self_crossing, solve_self_contacts
 from clothsim.solvers.base import Solver
-from clothsim.solvers.common import FUSED_MULTIPLY_ADD, accumulate_vertex_normals, integrate_and_predict
+from clothsim.solvers.common import (
+    FUSED_MULTIPLY_ADD,
+    accumulate_vertex_normals,
+    drag_normal_velocity,
+    integrate_and_predict,
+)
 
 __all__ = [
     "MassSpringSolver",
@@ -297,14 +302,8 @@ def _stencil_chunk(
             v0 += dt_r * (acc[c] * w + g0)
             v1 += dt_r * (acc[c + 1] * w + g1)
             v2 += dt_r * (acc[c + 2] * w + g2)
-            if drag > 0.0:  # as in `integrate_and_predict`: v_n *= exp(-drag dt)
-                n0, n1, n2 = normals[i, 0], normals[i, 1], normals[i, 2]
-                nn = n0 * n0 + n1 * n1 + n2 * n2
-                if nn > EPSILON_LENGTH**4:
-                    vn = keep * (v0 * n0 + v1 * n1 + v2 * n2) / nn
-                    v0 -= vn * n0
-                    v1 -= vn * n1
-                    v2 -= vn * n2
+            if drag > 0.0:
+                v0, v1, v2 = drag_normal_velocity(v0, v1, v2, normals, i, keep)
         qd_out[i, 0], qd_out[i, 1], qd_out[i, 2] = v0, v1, v2
         q_out[i, 0] = q[i, 0] + dt_r * v0
         q_out[i, 1] = q[i, 1] + dt_r * v1
