@@ -60,6 +60,7 @@ import numpy as np
 from numba import njit
 
 from clothsim.colliders import P_THICKNESS, ColliderSet, build_colliders
+from clothsim.constraints import cross3, dot3, sub3
 from clothsim.contact import resolve_contact
 from clothsim.mesh_collider import query_stack
 
@@ -216,21 +217,6 @@ class SelfCollisionArrays(NamedTuple):
 
 
 @njit(cache=True, inline="always")
-def _sub(a, b):
-    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
-
-
-@njit(cache=True, inline="always")
-def _dot(a, b):
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-
-@njit(cache=True, inline="always")
-def _cross(a, b):
-    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
-
-
-@njit(cache=True, inline="always")
 def _row(q, i):
     return (float(q[i, 0]), float(q[i, 1]), float(q[i, 2]))
 
@@ -251,16 +237,16 @@ def point_triangle_closest(p, a, b, c):
     Ericson 2004, "Real-time collision detection", 5.1.5 (Voronoi regions of the triangle).
     Returns (squared distance [m^2], wa, wb, wc); a degenerate triangle falls back to its vertices.
     """
-    ab, ac, ap = _sub(b, a), _sub(c, a), _sub(p, a)
-    d1, d2 = _dot(ab, ap), _dot(ac, ap)
+    ab, ac, ap = sub3(b, a), sub3(c, a), sub3(p, a)
+    d1, d2 = dot3(ab, ap), dot3(ac, ap)
     wa, wb, wc = 1.0, 0.0, 0.0
     if d1 <= 0.0 and d2 <= 0.0:
         pass
     else:
-        bp = _sub(p, b)
-        d3, d4 = _dot(ab, bp), _dot(ac, bp)
-        cp = _sub(p, c)
-        d5, d6 = _dot(ab, cp), _dot(ac, cp)
+        bp = sub3(p, b)
+        d3, d4 = dot3(ab, bp), dot3(ac, bp)
+        cp = sub3(p, c)
+        d5, d6 = dot3(ab, cp), dot3(ac, cp)
         vc = d1 * d4 - d3 * d2
         vb = d5 * d2 - d1 * d6
         va = d3 * d6 - d5 * d4
@@ -283,7 +269,7 @@ def point_triangle_closest(p, a, b, c):
                 wb, wc = vb / denom, vc / denom
                 wa = 1.0 - wb - wc
             else:  # zero area: the nearest vertex
-                da, db, dc = _dot(ap, ap), _dot(bp, bp), _dot(cp, cp)
+                da, db, dc = dot3(ap, ap), dot3(bp, bp), dot3(cp, cp)
                 if db < da and db <= dc:
                     wa, wb = 0.0, 1.0
                 elif dc < da:
@@ -293,7 +279,7 @@ def point_triangle_closest(p, a, b, c):
         wa * a[1] + wb * b[1] + wc * c[1] - p[1],
         wa * a[2] + wb * b[2] + wc * c[2] - p[2],
     )
-    return _dot(x, x), wa, wb, wc
+    return dot3(x, x), wa, wb, wc
 
 
 @njit(cache=True, inline="always")
@@ -303,18 +289,18 @@ def segment_segment_closest(p1, q1, p2, q2):
     Ericson 2004, 5.1.9, with parallel segments handled by clamping. Returns (squared distance
     [m^2], s, t): the points are p1 + s (q1 - p1) and p2 + t (q2 - p2).
     """
-    d1, d2, r = _sub(q1, p1), _sub(q2, p2), _sub(p1, p2)
-    a, e, f = _dot(d1, d1), _dot(d2, d2), _dot(d2, r)
+    d1, d2, r = sub3(q1, p1), sub3(q2, p2), sub3(p1, p2)
+    a, e, f = dot3(d1, d1), dot3(d2, d2), dot3(d2, r)
     if a <= _TINY and e <= _TINY:
         s, t = 0.0, 0.0
     elif a <= _TINY:
         s, t = 0.0, min(max(f / e, 0.0), 1.0)
     else:
-        c = _dot(d1, r)
+        c = dot3(d1, r)
         if e <= _TINY:
             s, t = min(max(-c / a, 0.0), 1.0), 0.0
         else:
-            b = _dot(d1, d2)
+            b = dot3(d1, d2)
             denom = a * e - b * b
             s = min(max((b * f - c * e) / denom, 0.0), 1.0) if denom > _PARALLEL_EPS * a * e else 0.0
             t = (b * s + f) / e
@@ -327,7 +313,7 @@ def segment_segment_closest(p1, q1, p2, q2):
         p1[1] + s * d1[1] - p2[1] - t * d2[1],
         p1[2] + s * d1[2] - p2[2] - t * d2[2],
     )
-    return _dot(x, x), s, t
+    return dot3(x, x), s, t
 
 
 @njit(cache=True, inline="always")
@@ -400,7 +386,7 @@ def _item_boxes(sc, qb):
             lo[k, d] = min(qb[a, d], qb[b, d]) - pad[k]
             hi[k, d] = max(qb[a, d], qb[b, d]) + pad[k]
             center[k, d] = 0.5 * (qb[a, d] + qb[b, d])
-        radius[k] = 0.5 * math.sqrt(_dot(_sub(_row(qb, a), _row(qb, b)), _sub(_row(qb, a), _row(qb, b))))
+        radius[k] = 0.5 * math.sqrt(dot3(sub3(_row(qb, a), _row(qb, b)), sub3(_row(qb, a), _row(qb, b))))
     for t in range(tris.shape[0]):
         a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
         k = v_count + e_count + t
@@ -412,9 +398,9 @@ def _item_boxes(sc, qb):
         m = _row(center, k)
         radius[k] = math.sqrt(
             max(
-                _dot(_sub(_row(qb, a), m), _sub(_row(qb, a), m)),
-                _dot(_sub(_row(qb, b), m), _sub(_row(qb, b), m)),
-                _dot(_sub(_row(qb, c), m), _sub(_row(qb, c), m)),
+                dot3(sub3(_row(qb, a), m), sub3(_row(qb, a), m)),
+                dot3(sub3(_row(qb, b), m), sub3(_row(qb, b), m)),
+                dot3(sub3(_row(qb, c), m), sub3(_row(qb, c), m)),
             )
         )
 
@@ -477,9 +463,9 @@ def _boxes_overlap(box, i, j) -> bool:
 def _spheres_apart(center, radius, a, b, reach) -> bool:
     """True when the bounding spheres of items a and b are at least reach apart (then so are the
     items): a cheap test before the exact distance."""
-    x = _sub(_row(center, a), _row(center, b))
+    x = sub3(_row(center, a), _row(center, b))
     gap = reach + radius[a] + radius[b]
-    return _dot(x, x) >= gap * gap
+    return dot3(x, x) >= gap * gap
 
 
 @njit(cache=True)
@@ -498,8 +484,8 @@ def _build_lists(sc):
     # Cells about the size of a padded edge: each item overlaps a few cells, a cell holds few items.
     length = 0.0
     for e in range(e_count):
-        d = _sub(_row(qb, edges[e, 1]), _row(qb, edges[e, 0]))
-        length += math.sqrt(_dot(d, d))
+        d = sub3(_row(qb, edges[e, 1]), _row(qb, edges[e, 0]))
+        length += math.sqrt(dot3(d, d))
     cell = _CELL_FACTOR * (length / max(e_count, 1) + 2.0 * np.median(sc.item_pad[:v_count]))
     inv = 1.0 / cell
     sc.cell_start[:] = 0
@@ -687,15 +673,15 @@ def _activate(q_prev, q, sc) -> int:
             if vt_rest_close[k] == 1:
                 continue
         pa = _row(q_prev, a)
-        nrm = _cross(_sub(_row(q_prev, b), pa), _sub(_row(q_prev, c), pa))
-        ln = math.sqrt(_dot(nrm, nrm))
+        nrm = cross3(sub3(_row(q_prev, b), pa), sub3(_row(q_prev, c), pa))
+        ln = math.sqrt(dot3(nrm, nrm))
         if ln * ln < _TINY:
             continue
-        side = _dot(_sub(_row(q_prev, v), pa), nrm) / ln
+        side = dot3(sub3(_row(q_prev, v), pa), nrm) / ln
         if abs(side) < 1e-6 * thickness:  # on the plane at the start: take the side it is on now
             pa_now = _row(q, a)
-            nrm_now = _cross(_sub(_row(q, b), pa_now), _sub(_row(q, c), pa_now))
-            side = _dot(_sub(_row(q, v), pa_now), nrm_now)
+            nrm_now = cross3(sub3(_row(q, b), pa_now), sub3(_row(q, c), pa_now))
+            side = dot3(sub3(_row(q, v), pa_now), nrm_now)
         sign = 1.0 if side >= 0.0 else -1.0
         active[n] = k
         for d in range(3):
@@ -722,8 +708,8 @@ def _activate(q_prev, q, sc) -> int:
             x0[2] + s * (x1[2] - x0[2]) - y0[2] - t * (y1[2] - y0[2]),
         )
         if d2 < (1e-6 * thickness) ** 2:  # touching at the start: use the edges' common normal
-            r = _cross(_sub(x1, x0), _sub(y1, y0))
-            d2 = _dot(r, r)
+            r = cross3(sub3(x1, x0), sub3(y1, y0))
+            d2 = dot3(r, r)
             if d2 < _TINY:
                 continue
         ln = math.sqrt(d2)
@@ -740,18 +726,18 @@ def _vt_geometry(q, v, a, b, c, ref):
     """Signed distance [m] of vertex v above triangle abc along the normal oriented like ref, the
     normal, and the barycentric weights of v's projection (inside = all >= 0)."""
     pa = _row(q, a)
-    ab, ac, ap = _sub(_row(q, b), pa), _sub(_row(q, c), pa), _sub(_row(q, v), pa)
-    nrm = _cross(ab, ac)
-    n2 = _dot(nrm, nrm)
+    ab, ac, ap = sub3(_row(q, b), pa), sub3(_row(q, c), pa), sub3(_row(q, v), pa)
+    nrm = cross3(ab, ac)
+    n2 = dot3(nrm, nrm)
     if n2 < _TINY:
         return np.inf, (0.0, 0.0, 0.0), 0.0, 0.0, 0.0
     inv = 1.0 / math.sqrt(n2)
     n = (nrm[0] * inv, nrm[1] * inv, nrm[2] * inv)
-    if _dot(n, (ref[0], ref[1], ref[2])) < 0.0:
+    if dot3(n, (ref[0], ref[1], ref[2])) < 0.0:
         n = (-n[0], -n[1], -n[2])
-    sd = _dot(ap, n)
-    wc = _dot(_cross(ab, ap), nrm) / n2
-    wb = _dot(_cross(ap, ac), nrm) / n2
+    sd = dot3(ap, n)
+    wc = dot3(cross3(ab, ap), nrm) / n2
+    wb = dot3(cross3(ap, ac), nrm) / n2
     return sd, n, 1.0 - wb - wc, wb, wc
 
 
@@ -767,7 +753,7 @@ def _ee_geometry(q, a0, a1, b0, b1, ref):
         x0[2] + s * (x1[2] - x0[2]) - y0[2] - t * (y1[2] - y0[2]),
     )
     r = (ref[0], ref[1], ref[2])
-    along = _dot(diff, r)
+    along = dot3(diff, r)
     if along > 0.0 and d2 > _TINY:
         dist = math.sqrt(d2)
         return dist, (diff[0] / dist, diff[1] / dist, diff[2] / dist), s, t
@@ -837,7 +823,7 @@ def _apply_pairs(q, q_prev, inv_mass, touched, sc, n_vt, n_all, friction_pass):
         r2 = _pair_displacement(q, q_prev, i0, i1, i2, i3, c0, c1, c2, c3, 2)
         rn = r0 * n[0] + r1 * n[1] + r2 * n[2]
         rel = (r0 - rn * n[0], r1 - rn * n[1], r2 - rn * n[2])
-        slip = math.sqrt(_dot(rel, rel))
+        slip = math.sqrt(dot3(rel, rel))
         if slip * slip < _TINY:
             continue
         limit = mu * lam * weight
@@ -900,25 +886,37 @@ def _relative_displacement(q_prev, q, i, m0, m1, m2):
     return math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
 
 
+@njit(cache=True, inline="always")
+def _pair_distance_at(q_prev, q, vertex_triangle, i0, i1, i2, i3, t):
+    """Distance [m] at time t of the path q_prev -> q between vertex i0 and triangle (i1, i2, i3)
+    (vertex_triangle) or between edges i0-i1 and i2-i3."""
+    p0, p1 = _lerp(q_prev, q, i0, t), _lerp(q_prev, q, i1, t)
+    p2, p3 = _lerp(q_prev, q, i2, t), _lerp(q_prev, q, i3, t)
+    if vertex_triangle:
+        d2 = point_triangle_closest(p0, p1, p2, p3)[0]
+    else:
+        d2 = segment_segment_closest(p0, p1, p2, p3)[0]
+    return math.sqrt(d2)
+
+
 @njit(cache=True)
-def _vt_ccd(q_prev, q, v, a, b, c, gap) -> float:
-    """Additive CCD of vertex v against triangle abc on the path q_prev -> q (t from 0 to 1).
+def _pair_ccd(q_prev, q, vertex_triangle, i0, i1, i2, i3, gap) -> float:
+    """Additive CCD of a vertex-triangle pair (vertex i0, triangle i1 i2 i3) or an edge-edge pair
+    (i0-i1, i2-i3) on the path q_prev -> q (t from 0 to 1).
 
     Returns 1.0 when they stay apart by min(gap, CCD_SEPARATION * d0) all along, else a time t < 1
     up to which they certainly do (where they come that close, or the step budget ran out)."""
     # Bound on the rate of change of the distance (Li et al. 2021, eq. 8): relative to the mean
-    # displacement m, |dv - m| + max_j |dt_j - m|.
-    m0, m1, m2 = _mean_displacement(q_prev, q, v, a, b, c)
-    lt = max(
-        _relative_displacement(q_prev, q, a, m0, m1, m2),
-        _relative_displacement(q_prev, q, b, m0, m1, m2),
-        _relative_displacement(q_prev, q, c, m0, m1, m2),
-    )
-    rate = _relative_displacement(q_prev, q, v, m0, m1, m2) + lt
+    # displacement m, the largest |d_j - m| of one side plus that of the other.
+    m0, m1, m2 = _mean_displacement(q_prev, q, i0, i1, i2, i3)
+    r0 = _relative_displacement(q_prev, q, i0, m0, m1, m2)
+    r1 = _relative_displacement(q_prev, q, i1, m0, m1, m2)
+    r2 = _relative_displacement(q_prev, q, i2, m0, m1, m2)
+    r3 = _relative_displacement(q_prev, q, i3, m0, m1, m2)
+    rate = r0 + max(r1, r2, r3) if vertex_triangle else max(r0, r1) + max(r2, r3)
     if rate <= 0.0:
         return 1.0
-    d2, _, _, _ = point_triangle_closest(_row(q_prev, v), _row(q_prev, a), _row(q_prev, b), _row(q_prev, c))
-    dist = math.sqrt(d2)
+    dist = _pair_distance_at(q_prev, q, vertex_triangle, i0, i1, i2, i3, 0.0)
     if dist <= 0.0:
         return 1.0  # touching already at the start: nothing this stage can restore
     target = min(gap, CCD_SEPARATION * dist)
@@ -931,41 +929,7 @@ def _vt_ccd(q_prev, q, v, a, b, c, gap) -> float:
         if t + step >= 1.0:
             return 1.0
         t += step
-        d2, _, _, _ = point_triangle_closest(
-            _lerp(q_prev, q, v, t), _lerp(q_prev, q, a, t), _lerp(q_prev, q, b, t), _lerp(q_prev, q, c, t)
-        )
-        dist = math.sqrt(d2)
-    return t
-
-
-@njit(cache=True)
-def _ee_ccd(q_prev, q, a0, a1, b0, b1, gap) -> float:
-    """Additive CCD of edge a0-a1 against edge b0-b1 (as `_vt_ccd`)."""
-    m0, m1, m2 = _mean_displacement(q_prev, q, a0, a1, b0, b1)
-    rate = max(
-        _relative_displacement(q_prev, q, a0, m0, m1, m2), _relative_displacement(q_prev, q, a1, m0, m1, m2)
-    ) + max(
-        _relative_displacement(q_prev, q, b0, m0, m1, m2), _relative_displacement(q_prev, q, b1, m0, m1, m2)
-    )
-    if rate <= 0.0:
-        return 1.0
-    d2, _, _ = segment_segment_closest(_row(q_prev, a0), _row(q_prev, a1), _row(q_prev, b0), _row(q_prev, b1))
-    dist = math.sqrt(d2)
-    if dist <= 0.0:
-        return 1.0
-    target = min(gap, CCD_SEPARATION * dist)
-    t = 0.0
-    for _ in range(CCD_MAX_ITERATIONS):
-        if dist <= target:
-            return t
-        step = (dist - target) / rate
-        if t + step >= 1.0:
-            return 1.0
-        t += step
-        d2, _, _ = segment_segment_closest(
-            _lerp(q_prev, q, a0, t), _lerp(q_prev, q, a1, t), _lerp(q_prev, q, b0, t), _lerp(q_prev, q, b1, t)
-        )
-        dist = math.sqrt(d2)
+        dist = _pair_distance_at(q_prev, q, vertex_triangle, i0, i1, i2, i3, t)
     return t
 
 
@@ -1070,7 +1034,7 @@ def prevent_self_crossing(q_prev, q, inv_mass, touched, sc):
                     continue
             elif max(changed[v], changed[a], changed[b], changed[c]) != p - 1:
                 continue
-            safe = _vt_ccd(q_prev, q, v, a, b, c, gap)
+            safe = _pair_ccd(q_prev, q, True, v, a, b, c, gap)
             if safe < 1.0:
                 beta = CCD_BACKOFF * safe
                 for i in (v, a, b, c):
@@ -1083,7 +1047,7 @@ def prevent_self_crossing(q_prev, q, inv_mass, touched, sc):
                     continue
             elif max(changed[a0], changed[a1], changed[b0], changed[b1]) != p - 1:
                 continue
-            safe = _ee_ccd(q_prev, q, a0, a1, b0, b1, gap)
+            safe = _pair_ccd(q_prev, q, False, a0, a1, b0, b1, gap)
             if safe < 1.0:
                 beta = CCD_BACKOFF * safe
                 for i in (a0, a1, b0, b1):
