@@ -3,6 +3,7 @@ response, continuous detection, and whole stress scenes checked by the independe
 
 from __future__ import annotations
 
+import importlib.util
 import math
 from dataclasses import replace
 from pathlib import Path
@@ -265,21 +266,22 @@ def test_blow_up_is_reported_with_self_collision_on():
 # Whole scenes: the pile (bundled) and the twist, at sizes CI can afford.
 
 
-def _write_pile_cloth(path: Path, n: int, *, size: float = 1.0, bottom: float = 0.3, tilt_deg: float = 15.0):
-    """The pile scene's cloth at n x n vertices (as benchmarks/bench_self_collision.py writes it)."""
-    grid = grid_cloth((size, size), (n, n), (0.0, 0.0, 0.0))
-    q = grid.rest_q
-    up = q[:, 2] + 0.5 * size
-    tilt = math.radians(tilt_deg)
-    v = np.stack([q[:, 0], bottom + up * math.cos(tilt), up * math.sin(tilt)], axis=1)
-    lines = [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in v]
-    lines += [f"f {a} {b} {c}" for a, b, c in grid.tri_indices + 1]
-    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+def _load_benchmark(name: str):
+    """A script of benchmarks/ as a module, for the scene builders the benchmarks and tests share."""
+    path = Path(__file__).resolve().parent.parent / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+write_pile_cloth = _load_benchmark("bench_self_collision").write_pile_cloth
+"""The pile scene's cloth at n x n vertices, written as the benchmark writes it."""
 
 
 def _pile(tmp_path, n=16, *, duration=1.5, solver=SolverName.XPBD, self_collision=True):
     obj = tmp_path / f"pile_{n}.obj"
-    _write_pile_cloth(obj, n)
+    write_pile_cloth(obj, n)
     scene = clothsim.load_scene(PILE_SCENE)
     substeps = scene.simulation.substeps if solver is SolverName.XPBD else None  # its stable default
     return replace(
