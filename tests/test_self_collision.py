@@ -328,8 +328,11 @@ def test_pile_has_no_self_intersection_at_any_frame(tmp_path, solver):
     i, j = sim.model.spring_indices.T
     strain = np.linalg.norm(positions[:, j] - positions[:, i], axis=2) / sim.model.spring_rest_length - 1.0
     assert strain.max() < 0.05
-    q = positions[-1]
-    d = _vertex_layer_distance(q, sim.faces, sim.model.particle_rest_q, THICKNESS)
+    # The layer distances of the last three frames (a tenth of a second): a few vertices' contacts
+    # come and go as the pile settles, so one frame alone samples them by chance.
+    d = np.concatenate(
+        [_vertex_layer_distance(q, sim.faces, sim.model.particle_rest_q, THICKNESS) for q in positions[-3:]]
+    )
     touching = d[d < 2 * THICKNESS]
     assert len(touching) > 10  # it did fold onto itself
     assert touching.min() >= 0.75 * THICKNESS
@@ -448,7 +451,9 @@ def test_two_cloths_on_the_sphere_do_not_pass_through_each_other(tmp_path):
     self-collision the upper one falls through the lower one onto the sphere. (24 x 24: the checker
     measures the sphere against whole triangles, and a triangle's diagonal of 6 cm sags 1.6 mm
     between its vertices, within the thickness they keep; at 12 x 12 it would sag 7 mm, into the
-    sphere.)"""
+    sphere. The same sag is why the upper cloth is measured against the lower cloth's triangles,
+    not against the sphere: above the middle of a lower triangle it is up to 1.6 mm, 0.4
+    thicknesses, nearer the sphere than the lower cloth's vertices are.)"""
     n = 24
     sim = clothsim.Simulation(_two_cloths(n=n))
     assert sim.model.particle_count == 2 * n * n
@@ -460,9 +465,18 @@ def test_two_cloths_on_the_sphere_do_not_pass_through_each_other(tmp_path):
     # sphere at radius + thickness, and the upper one on the lower one.
     near_top = [np.hypot(c[:, 0], c[:, 2]) < 0.05 for c in (lower, upper)]
     radius_lower = np.linalg.norm(lower[near_top[0]], axis=1)
-    radius_upper = np.linalg.norm(upper[near_top[1]], axis=1)
     assert radius_lower.min() == pytest.approx(0.3 + THICKNESS, abs=1e-5)
-    assert radius_upper.min() >= 0.3 + 1.75 * THICKNESS
+    lower_faces = sim.faces[sim.faces.max(axis=1) < n * n]
+    gap = [
+        min(
+            math.sqrt(point_triangle_closest(tuple(p), tuple(lower[a]), tuple(lower[b]), tuple(lower[c]))[0])
+            for a, b, c in lower_faces
+            if np.linalg.norm(lower[[a, b, c]].mean(axis=0) - p) < 0.1
+        )
+        for p in upper[near_top[1]]
+    ]
+    assert min(gap) >= 0.75 * THICKNESS  # kept apart
+    assert np.median(gap) < 2 * THICKNESS  # and lying on it
     off = check_result(clothsim.Simulation(_two_cloths(n=n, self_collision=False)).run(tmp_path / "off"))
     assert off.pair_count.max() > 0
 

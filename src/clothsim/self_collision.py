@@ -1,6 +1,7 @@
 """Self-collision of a cloth: vertex-triangle and edge-edge contact within the cloth's thickness.
 
-A substep calls two stages, both compiled, serial and deterministic:
+A substep calls two stages, both compiled and deterministic (serial but for the search of a list
+rebuild, see Broad phase):
 
 1. `solve_self_contacts`, after the solver's constraint (or force) stage and before collider
    contacts: every vertex-triangle and edge-edge pair closer than `thickness` is pushed apart to
@@ -32,19 +33,23 @@ A substep calls two stages, both compiled, serial and deterministic:
    moving collider sweeps a vertex against the cloth, the collider wins).
 
 Broad phase (Ten Minute Physics, "Spatial hashing", with boxes instead of points): the boxes of all
-vertices, edges and triangles, padded by half the thickness plus a per-vertex half-skin, are
-counting-sorted into a hashed grid; within each bucket, vertex-triangle and edge-edge pairs whose
-boxes overlap are tested, each pair in the one bucket that holds the lower corner of the boxes'
-overlap, and pairs closer than thickness plus both half-skins are listed. The cost is linear in
-the number of primitives. The lists are reused over substeps while no vertex has moved more than
-its half-skin relative to the cloth's mean motion since they were built (a pair's distance is
-invariant under a common translation and changes by at most the two sides' relative
-displacements, so every pair that can come within `thickness` is listed); the half-skin of a
-vertex grows with its motion, so fast motion rebuilds the lists with a longer reach instead of
-being capped. Pair lists live in preallocated buffers; when a
-rebuild needs more room the stage sets a flag, and `SelfCollision.needs_retry` grows the buffers so
-that the solver repeats the substep from the same input state, with the lists rebuilt at its start
-(a run that grows its buffers is as deterministic as any other).
+vertices, edges and triangles are padded by half the thickness plus a per-vertex half-skin. Only
+the triangles' boxes are counting-sorted into a hashed grid: every vertex and every edge is owned
+by one triangle that holds it, whose box holds the item's box, so two items whose boxes overlap
+have owners whose boxes overlap. Within each bucket, the pairs of triangles whose boxes overlap
+are taken, each pair in the one bucket that holds the lower corner of the boxes' overlap, and
+the vertices each owns are tested against the other triangle and the edges each owns against
+the other's edges; pairs closer than thickness plus both half-skins are listed. The cost is
+linear in the number of primitives, and the buckets are searched in parallel, in chunks whose
+lists are joined in a fixed order (the same lists on any number of threads). The lists are
+reused over substeps while no vertex has moved more than its half-skin relative to the cloth's
+mean motion since they were built (a pair's distance is invariant under a common translation and
+changes by at most the two sides' relative displacements, so every pair that can come within
+`thickness` is listed); the half-skin of a vertex grows with its motion, so fast motion rebuilds
+the lists with a longer reach instead of being capped. Pair lists live in preallocated buffers;
+when a rebuild needs more room the stage sets a flag, and `SelfCollision.needs_retry` grows the
+buffers so that the solver repeats the substep from the same input state, with the lists rebuilt
+at its start (a run that grows its buffers is as deterministic as any other).
 
 Pairs that are closer than `thickness` in the cloth's rest shape (neighbours on a fine mesh) get no
 proximity response, which would fight the cloth's own elasticity; they still get continuous
@@ -57,7 +62,7 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from clothsim.colliders import P_THICKNESS, ColliderSet, build_colliders
 from clothsim.constraints import cross3, dot3, sub3
@@ -72,6 +77,7 @@ __all__ = [
     "point_triangle_closest",
     "segment_segment_closest",
     "cloth_edges",
+    "owned_items",
     "SELF_CONTACT_ITERATIONS",
     "SKIN_MIN_FACTOR",
     "SKIN_GROWTH",
@@ -167,10 +173,12 @@ class SelfCollisionArrays(NamedTuple):
         item_center, item_radius: bounding spheres [m] of the items, (V + E + T, 3) and (V + E + T,).
         cell_start: hashed grid, bucket h holds cell_entries[cell_start[h]:cell_start[h + 1]],
             shape (table + 1,), int64.
-        cell_entries: rows (item, cell key, corner mask) of the buckets, shape (entry capacity, 3),
-            int64; grouped_entries: a bucket's (item, cell key) sorted by group, (entry capacity, 2),
-            and grouped_boxes their boxes (lo, hi), (entry capacity, 6), float64.
-        item_cell: the lowest cell (x, y, z) of each item's box, shape (V + E + T, 3), int64.
+        cell_entries: rows (triangle, cell key, corner mask) of the buckets, shape (entry
+            capacity, 3), int64; grouped_entries: a bucket's (triangle, cell key) sorted by corner
+            mask, (entry capacity, 2).
+        owned: the vertices (columns 0-2) and edges (3-5) that each triangle owns, each kind
+            followed by -1s: every vertex and edge of the cloth is owned by the first triangle
+            that holds it, shape (T, 6), int32.
         failsafe_pass: pass in which the failsafe last shortened each vertex's step (0 = not),
             shape (V,), int32.
         failsafe_step: fraction of its step each vertex keeps, shape (V,), float64.
@@ -206,8 +214,7 @@ class SelfCollisionArrays(NamedTuple):
     cell_start: np.ndarray
     cell_entries: np.ndarray
     grouped_entries: np.ndarray
-    grouped_boxes: np.ndarray
-    item_cell: np.ndarray
+    owned: np.ndarray
     failsafe_pass: np.ndarray
     failsafe_step: np.ndarray
 
@@ -361,35 +368,29 @@ def _hash(ix, iy, iz, mask):
 
 
 @njit(cache=True)
-def _item_boxes(sc, qb):
-    """Boxes of every vertex, edge and triangle at qb, padded by half the thickness plus the item's
-    half-skin (the largest of its vertices'): two items' boxes overlap whenever the items are
-    closer than thickness + their half-skins. Items are numbered vertices, edges, triangles."""
-    half = 0.5 * sc.thickness[0]
-    skin = sc.skin
-    lo, hi, pad = sc.item_lo, sc.item_hi, sc.item_pad
-    center, radius = sc.item_center, sc.item_radius
-    edges, tris = sc.edge_indices, sc.tri_indices
+def _item_box(qb, edges, tris, skin, half, lo, hi, pad, center, radius, k):
+    """Box and bounding sphere of item k (vertices, then edges, then triangles) at qb, padded by
+    half the thickness (half) plus the item's half-skin (the largest of its vertices'): two items'
+    boxes overlap whenever the items are closer than thickness + their half-skins."""
     v_count, e_count = qb.shape[0], edges.shape[0]
-    for i in range(v_count):
-        pad[i] = half + skin[i]
-        radius[i] = 0.0
+    if k < v_count:
+        pad[k] = half + skin[k]
+        radius[k] = 0.0
         for d in range(3):
-            lo[i, d] = qb[i, d] - pad[i]
-            hi[i, d] = qb[i, d] + pad[i]
-            center[i, d] = qb[i, d]
-    for e in range(e_count):
-        a, b = edges[e, 0], edges[e, 1]
-        k = v_count + e
+            lo[k, d] = qb[k, d] - pad[k]
+            hi[k, d] = qb[k, d] + pad[k]
+            center[k, d] = qb[k, d]
+    elif k < v_count + e_count:
+        a, b = edges[k - v_count, 0], edges[k - v_count, 1]
         pad[k] = half + max(skin[a], skin[b])
         for d in range(3):
             lo[k, d] = min(qb[a, d], qb[b, d]) - pad[k]
             hi[k, d] = max(qb[a, d], qb[b, d]) + pad[k]
             center[k, d] = 0.5 * (qb[a, d] + qb[b, d])
         radius[k] = 0.5 * math.sqrt(dot3(sub3(_row(qb, a), _row(qb, b)), sub3(_row(qb, a), _row(qb, b))))
-    for t in range(tris.shape[0]):
+    else:
+        t = k - v_count - e_count
         a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
-        k = v_count + e_count + t
         pad[k] = half + max(skin[a], skin[b], skin[c])
         for d in range(3):
             lo[k, d] = min(qb[a, d], qb[b, d], qb[c, d]) - pad[k]
@@ -405,25 +406,37 @@ def _item_boxes(sc, qb):
         )
 
 
+@njit(cache=True, parallel=True)
+def _item_boxes(sc, qb):
+    """`_item_box` of every item."""
+    half = 0.5 * sc.thickness[0]
+    skin, edges, tris = sc.skin, sc.edge_indices, sc.tri_indices
+    lo, hi, pad, center, radius = sc.item_lo, sc.item_hi, sc.item_pad, sc.item_center, sc.item_radius
+    # _item_box stays a call: inlined into this loop, Numba 0.68 dropped its radius stores.
+    for k in prange(lo.shape[0]):
+        _item_box(qb, edges, tris, skin, half, lo, hi, pad, center, radius, k)
+
+
 @njit(cache=True)
 def _grid_pass(sc, inv_cell, fill) -> int:
-    """Insert every item into the buckets of the cells its box overlaps (one entry per cell: two
-    cells of an item may share a bucket, and the entries keep them apart by their cell keys).
-    fill = False counts (into cell_start) and stores each item's lowest cell (item_cell);
-    fill = True writes cell_entries rows (item, cell key, corner mask) by decrement. The corner
-    mask has bit d set where the cell is the item's lowest along axis d: a pair of items is
-    reported in a cell exactly when the OR of their masks there is 7. Returns the entry count."""
-    lo, hi, first = sc.item_lo, sc.item_hi, sc.item_cell
+    """Insert every triangle into the buckets of the cells its box overlaps (one entry per cell:
+    two cells of a triangle may share a bucket, and the entries keep them apart by their cell
+    keys). fill = False counts (into cell_start); fill = True writes cell_entries rows (triangle,
+    cell key, corner mask) by decrement. The corner mask has bit d set where the cell is the
+    triangle's lowest along axis d: a pair of triangles is reported in a cell exactly when the OR
+    of their masks there is 7. Returns the entry count."""
+    lo, hi = sc.item_lo, sc.item_hi
     cell_start, ent = sc.cell_start, sc.cell_entries
+    t0 = sc.build_q.shape[0] + sc.edge_indices.shape[0]
     mask = cell_start.shape[0] - 2
     total = 0
-    for k in range(lo.shape[0]):
+    for t in range(sc.tri_indices.shape[0]):
+        k = t0 + t
         x0, y0, z0 = (
             math.floor(lo[k, 0] * inv_cell),
             math.floor(lo[k, 1] * inv_cell),
             math.floor(lo[k, 2] * inv_cell),
         )
-        first[k, 0], first[k, 1], first[k, 2] = x0, y0, z0
         for ix in range(x0, math.floor(hi[k, 0] * inv_cell) + 1):
             for iy in range(y0, math.floor(hi[k, 1] * inv_cell) + 1):
                 for iz in range(z0, math.floor(hi[k, 2] * inv_cell) + 1):
@@ -432,7 +445,7 @@ def _grid_pass(sc, inv_cell, fill) -> int:
                     if fill:
                         cell_start[h] -= 1
                         row = cell_start[h]
-                        ent[row, 0] = k
+                        ent[row, 0] = t
                         ent[row, 1] = _cell_key(ix, iy, iz)
                         ent[row, 2] = (ix == x0) | ((iy == y0) << 1) | ((iz == z0) << 2)
                     else:
@@ -440,21 +453,11 @@ def _grid_pass(sc, inv_cell, fill) -> int:
     return total
 
 
-_GROUPS = 24
-"""Groups of a bucket's entries: corner mask (8) times item type (vertex, edge, triangle)."""
-
-
 @njit(cache=True, inline="always")
-def _group(item, corner_mask, v_count, t0):
-    kind = 0 if item < v_count else (1 if item < t0 else 2)
-    return 3 * corner_mask + kind
-
-
-@njit(cache=True, inline="always")
-def _boxes_overlap(box, i, j) -> bool:
-    """Whether rows i and j of box (lo x, y, z, hi x, y, z) overlap."""
+def _boxes_overlap(lo, hi, i, j) -> bool:
+    """Whether the boxes of items i and j overlap."""
     for d in range(3):
-        if box[i, d] > box[j, 3 + d] or box[j, d] > box[i, 3 + d]:
+        if lo[i, d] > hi[j, d] or lo[j, d] > hi[i, d]:
             return False
     return True
 
@@ -469,19 +472,202 @@ def _spheres_apart(center, radius, a, b, reach) -> bool:
 
 
 @njit(cache=True)
+def _grid_arrays(sc):
+    """The arrays that `_bucket_pairs` uses, as a plain tuple (a parallel loop cannot take the
+    whole `SelfCollisionArrays`, which holds the colliders' named tuple)."""
+    return (
+        sc.build_q,
+        sc.tri_indices,
+        sc.edge_indices,
+        sc.owned,
+        sc.thickness,
+        sc.skin,
+        sc.cell_entries,
+        sc.grouped_entries,
+        sc.item_lo,
+        sc.item_hi,
+        sc.cell_start,
+        sc.item_center,
+        sc.item_radius,
+        sc.vt_pairs,
+        sc.vt_distance,
+        sc.vt_rest_close,
+        sc.ee_pairs,
+        sc.ee_distance,
+        sc.ee_rest_close,
+    )
+
+
+_BUILD_CHUNKS = 64
+"""The buckets are split into this many chunks of about equal entry counts, searched in parallel;
+each writes its pairs into its own slice of the pair buffers (sized by its share of the entries),
+and the slices are then packed in chunk order, so the lists do not depend on the thread count."""
+
+
+@njit(cache=True, inline="always")
+def _chunk_slot(total_entries, entries_before, capacity) -> int:
+    """Start of a chunk's slice in a pair buffer: its share of the buffer by entries before it."""
+    return (capacity * entries_before) // max(total_entries, 1)
+
+
+@njit(cache=True)
+def _bucket_pairs(g, order, p0, p1, vt0, vt1, ee0, ee1) -> tuple[int, int]:
+    """List the close pairs that the triangle pairs of buckets order[p0:p1] own (see
+    `_build_lists`) into rows vt0 <= k < vt1 of the vertex-triangle buffers and ee0 <= k < ee1 of
+    the edge-edge ones. Returns how many pairs of each kind the buckets hold (pairs beyond a slice
+    are counted, not written). g: the `_grid_arrays` tuple."""
+    qb, tris, edges, owned, thickness_, skin, ent, grouped, lo, hi, cell_start, center, radius = g[:13]
+    vt_pairs, vt_distance, vt_rest_close, ee_pairs, ee_distance, ee_rest_close = g[13:]
+    thickness = thickness_[0]
+    v_count = qb.shape[0]
+    t0 = v_count + edges.shape[0]
+    group_start = np.zeros(9, np.int64)
+    group_fill = np.zeros(8, np.int64)
+    n_vt = vt0
+    n_ee = ee0
+    for p in range(p0, p1):
+        h = order[p]
+        first, end = cell_start[h], cell_start[h + 1]
+        # Sort the bucket's entries by corner mask so that only pairs whose masks OR to 7 (the
+        # pairs this cell reports) are visited.
+        group_start[:] = 0
+        for i in range(first, end):
+            group_start[ent[i, 2] + 1] += 1
+        for m in range(8):
+            group_start[m + 1] += group_start[m]
+            group_fill[m] = first + group_start[m]
+        for i in range(first, end):
+            row = group_fill[ent[i, 2]]
+            grouped[row, 0] = ent[i, 0]
+            grouped[row, 1] = ent[i, 1]
+            group_fill[ent[i, 2]] += 1
+        for m1 in range(8):
+            for m2 in range(m1, 8):
+                if m1 | m2 != 7:
+                    continue
+                for i1 in range(first + group_start[m1], first + group_start[m1 + 1]):
+                    t1 = grouped[i1, 0]
+                    j0 = i1 + 1 if m1 == m2 else first + group_start[m2]
+                    for i2 in range(j0, first + group_start[m2 + 1]):
+                        t2 = grouped[i2, 0]
+                        if grouped[i2, 1] != grouped[i1, 1] or not _boxes_overlap(lo, hi, t0 + t1, t0 + t2):
+                            continue
+                        # The vertices each triangle owns against the other triangle.
+                        for side in range(2):
+                            ta, tb = (t1, t2) if side == 0 else (t2, t1)
+                            a, b, c = tris[tb, 0], tris[tb, 1], tris[tb, 2]
+                            kb = t0 + tb
+                            for o in range(3):
+                                v = owned[ta, o]
+                                if v < 0:
+                                    break
+                                if v == a or v == b or v == c or not _boxes_overlap(lo, hi, v, kb):
+                                    continue
+                                reach = thickness + skin[v] + max(skin[a], skin[b], skin[c])
+                                if _spheres_apart(center, radius, v, kb, reach):
+                                    continue
+                                d = _vt_distance(qb, v, a, b, c)
+                                if d >= reach:
+                                    continue
+                                if n_vt < vt1:
+                                    vt_pairs[n_vt, 0] = v
+                                    vt_pairs[n_vt, 1] = tb
+                                    vt_distance[n_vt] = d
+                                    vt_rest_close[n_vt] = _UNKNOWN
+                                n_vt += 1
+                        # The edges of one against the edges of the other.
+                        for o1 in range(3, 6):
+                            e = owned[t1, o1]
+                            if e < 0:
+                                break
+                            a0, a1 = edges[e, 0], edges[e, 1]
+                            for o2 in range(3, 6):
+                                f = owned[t2, o2]
+                                if f < 0:
+                                    break
+                                b0, b1 = edges[f, 0], edges[f, 1]
+                                if b0 == a0 or b0 == a1 or b1 == a0 or b1 == a1:
+                                    continue
+                                if not _boxes_overlap(lo, hi, v_count + e, v_count + f):
+                                    continue
+                                reach = thickness + max(skin[a0], skin[a1]) + max(skin[b0], skin[b1])
+                                if _spheres_apart(center, radius, v_count + e, v_count + f, reach):
+                                    continue
+                                d = _ee_distance(qb, a0, a1, b0, b1)
+                                if d >= reach:
+                                    continue
+                                if n_ee < ee1:
+                                    ee_pairs[n_ee, 0] = min(e, f)
+                                    ee_pairs[n_ee, 1] = max(e, f)
+                                    ee_distance[n_ee] = d
+                                    ee_rest_close[n_ee] = _UNKNOWN
+                                n_ee += 1
+    return n_vt - vt0, n_ee - ee0
+
+
+@njit(cache=True)
+def _bucket_order(sc):
+    """The buckets with at least two entries, in the order of the lowest triangle they hold, and
+    before[p], the entries of order[:p]. Neighbouring triangles have neighbouring indices in a
+    cloth (grid rows, the faces of a mesh file), so in this order the items that one bucket's
+    pairs read are mostly in cache from the buckets before it; the hash alone would scatter the
+    visits over memory."""
+    cell_start, ent = sc.cell_start, sc.cell_entries
+    n_tris = sc.tri_indices.shape[0]
+    lowest = np.empty(cell_start.shape[0] - 1, np.int64)
+    tally = np.zeros(n_tris + 1, np.int64)
+    for h in range(lowest.shape[0]):
+        m = n_tris
+        if cell_start[h + 1] - cell_start[h] >= 2:
+            for i in range(cell_start[h], cell_start[h + 1]):
+                m = min(m, ent[i, 0])
+        lowest[h] = m
+        tally[m] += 1
+    used = lowest.shape[0] - tally[n_tris]
+    running = 0
+    for t in range(n_tris):
+        running += tally[t]
+        tally[t] = running - tally[t]  # first position of the buckets whose lowest triangle is t
+    order = np.empty(used, np.int64)
+    for h in range(lowest.shape[0]):
+        if lowest[h] < n_tris:
+            order[tally[lowest[h]]] = h
+            tally[lowest[h]] += 1
+    before = np.empty(used + 1, np.int64)
+    before[0] = 0
+    for p in range(used):
+        before[p + 1] = before[p] + cell_start[order[p] + 1] - cell_start[order[p]]
+    return order, before
+
+
+@njit(cache=True, inline="always")
+def _pack_rows(pairs, distance, rest_close, source, target, count):
+    """Move rows source ... source + count - 1 of a pair buffer down to target (target <= source)."""
+    for k in range(count):
+        pairs[target + k, 0] = pairs[source + k, 0]
+        pairs[target + k, 1] = pairs[source + k, 1]
+        distance[target + k] = distance[source + k]
+        rest_close[target + k] = rest_close[source + k]
+
+
+@njit(cache=True, parallel=True)
 def _build_lists(sc):
     """List every vertex-triangle and edge-edge pair (sharing no vertex) closer, at sc.build_q, than
     thickness plus the two sides' half-skins. Sets the overflow flag when a buffer is too small
-    (counts then hold the sizes needed)."""
+    (counts then hold the sizes needed).
+
+    Only triangles go into the hashed grid. Every vertex and every edge is owned by one triangle
+    that holds it (`SelfCollisionArrays.owned`), whose box holds the item's box; so when a vertex's
+    box overlaps a triangle's, or one edge's another's, the boxes of their owners overlap, and the
+    pair is found, once, where that pair of triangles is reported (a vertex or an edge against its
+    own owner shares a vertex with it). Triangles are fewer and larger than the items, so the grid
+    visits several times fewer pairs than one of all vertices, edges and triangles would."""
     qb = sc.build_q
-    tris, edges = sc.tri_indices, sc.edge_indices
-    thickness = sc.thickness[0]
+    edges = sc.edge_indices
     counts = sc.counts
-    skin = sc.skin
     v_count, e_count = qb.shape[0], edges.shape[0]
-    t0 = v_count + e_count
     _item_boxes(sc, qb)
-    # Cells about the size of a padded edge: each item overlaps a few cells, a cell holds few items.
+    # Cells about the size of a padded edge: each triangle overlaps a few cells, a cell holds few.
     length = 0.0
     for e in range(e_count):
         d = sub3(_row(qb, edges[e, 1]), _row(qb, edges[e, 0]))
@@ -501,94 +687,58 @@ def _build_lists(sc):
     sc.cell_start[sc.cell_start.shape[0] - 1] = running
     _grid_pass(sc, inv, True)
 
+    # Chunks of about equal entry counts of the bucket order; chunk c searches the buckets
+    # order[bucket[c]:bucket[c + 1]] and writes into its share of each pair buffer.
+    order, before = _bucket_order(sc)
+    total = before[order.shape[0]]
+    bucket = np.searchsorted(before, (np.arange(_BUILD_CHUNKS + 1) * total) // _BUILD_CHUNKS)
+    bucket[0] = 0
+    bucket[_BUILD_CHUNKS] = order.shape[0]
     cap_vt, cap_ee = sc.vt_pairs.shape[0], sc.ee_pairs.shape[0]
-    ent, grouped, box, lo, hi = sc.cell_entries, sc.grouped_entries, sc.grouped_boxes, sc.item_lo, sc.item_hi
-    cell_start, center, radius = sc.cell_start, sc.item_center, sc.item_radius
-    vt_pairs, vt_distance, vt_rest_close = sc.vt_pairs, sc.vt_distance, sc.vt_rest_close
-    ee_pairs, ee_distance, ee_rest_close = sc.ee_pairs, sc.ee_distance, sc.ee_rest_close
-    group_start = np.zeros(_GROUPS + 1, np.int64)
-    group_fill = np.zeros(_GROUPS, np.int64)
+    found_vt = np.zeros(_BUILD_CHUNKS, np.int64)
+    found_ee = np.zeros(_BUILD_CHUNKS, np.int64)
+    g = _grid_arrays(sc)
+    for c in prange(_BUILD_CHUNKS):
+        entries_before, entries_after = before[bucket[c]], before[bucket[c + 1]]
+        found_vt[c], found_ee[c] = _bucket_pairs(
+            g,
+            order,
+            bucket[c],
+            bucket[c + 1],
+            _chunk_slot(total, entries_before, cap_vt),
+            _chunk_slot(total, entries_after, cap_vt),
+            _chunk_slot(total, entries_before, cap_ee),
+            _chunk_slot(total, entries_after, cap_ee),
+        )
+    # Pack the slices in chunk order; a chunk whose slice was too small gives the buffer size
+    # that would have made its slice big enough.
     n_vt = 0
     n_ee = 0
-    for h in range(cell_start.shape[0] - 1):
-        first, end = cell_start[h], cell_start[h + 1]
-        if end - first < 2:
-            continue
-        # Sort the bucket's entries by (corner mask, item type) so that only pairs whose masks
-        # OR to 7 (the pairs this cell reports) are visited.
-        group_start[:] = 0
-        for i in range(first, end):
-            group_start[_group(ent[i, 0], ent[i, 2], v_count, t0) + 1] += 1
-        for g in range(_GROUPS):
-            group_start[g + 1] += group_start[g]
-            group_fill[g] = first + group_start[g]
-        for i in range(first, end):
-            g = _group(ent[i, 0], ent[i, 2], v_count, t0)
-            row = group_fill[g]
-            grouped[row, 0] = ent[i, 0]
-            grouped[row, 1] = ent[i, 1]
-            for d in range(3):  # the boxes next to each other: the pair loops read memory in order
-                box[row, d] = lo[ent[i, 0], d]
-                box[row, 3 + d] = hi[ent[i, 0], d]
-            group_fill[g] += 1
-        for m1 in range(8):
-            for m2 in range(8):
-                if m1 | m2 != 7:
-                    continue
-                # Vertex (mask m1) against triangle (mask m2).
-                for iv in range(first + group_start[3 * m1], first + group_start[3 * m1 + 1]):
-                    v = grouped[iv, 0]
-                    for it in range(first + group_start[3 * m2 + 2], first + group_start[3 * m2 + 3]):
-                        k = grouped[it, 0]
-                        if grouped[it, 1] != grouped[iv, 1] or not _boxes_overlap(box, iv, it):
-                            continue
-                        t = k - t0
-                        a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
-                        if v == a or v == b or v == c:
-                            continue
-                        reach = thickness + skin[v] + max(skin[a], skin[b], skin[c])
-                        if _spheres_apart(center, radius, v, k, reach):
-                            continue
-                        d = _vt_distance(qb, v, a, b, c)
-                        if d >= reach:
-                            continue
-                        if n_vt < cap_vt:
-                            vt_pairs[n_vt, 0] = v
-                            vt_pairs[n_vt, 1] = t
-                            vt_distance[n_vt] = d
-                            vt_rest_close[n_vt] = _UNKNOWN
-                        n_vt += 1
-                if m2 < m1:
-                    continue
-                # Edge (mask m1) against edge (mask m2), each unordered pair once.
-                for i1 in range(first + group_start[3 * m1 + 1], first + group_start[3 * m1 + 2]):
-                    k1 = grouped[i1, 0]
-                    a0, a1 = edges[k1 - v_count, 0], edges[k1 - v_count, 1]
-                    j0 = i1 + 1 if m1 == m2 else first + group_start[3 * m2 + 1]
-                    for i2 in range(j0, first + group_start[3 * m2 + 2]):
-                        k2 = grouped[i2, 0]
-                        if grouped[i2, 1] != grouped[i1, 1] or not _boxes_overlap(box, i1, i2):
-                            continue
-                        b0, b1 = edges[k2 - v_count, 0], edges[k2 - v_count, 1]
-                        if b0 == a0 or b0 == a1 or b1 == a0 or b1 == a1:
-                            continue
-                        reach = thickness + max(skin[a0], skin[a1]) + max(skin[b0], skin[b1])
-                        if _spheres_apart(center, radius, k1, k2, reach):
-                            continue
-                        d = _ee_distance(qb, a0, a1, b0, b1)
-                        if d >= reach:
-                            continue
-                        if n_ee < cap_ee:
-                            ee_pairs[n_ee, 0] = k1 - v_count
-                            ee_pairs[n_ee, 1] = k2 - v_count
-                            ee_distance[n_ee] = d
-                            ee_rest_close[n_ee] = _UNKNOWN
-                        n_ee += 1
-    counts[_VT_COUNT] = n_vt
-    counts[_EE_COUNT] = n_ee
+    need_vt = 0
+    need_ee = 0
+    for c in range(_BUILD_CHUNKS):
+        entries_before, entries_after = before[bucket[c]], before[bucket[c + 1]]
+        slot_vt = _chunk_slot(total, entries_before, cap_vt)
+        slot_ee = _chunk_slot(total, entries_before, cap_ee)
+        room_vt = _chunk_slot(total, entries_after, cap_vt) - slot_vt
+        room_ee = _chunk_slot(total, entries_after, cap_ee) - slot_ee
+        if found_vt[c] > room_vt or found_ee[c] > room_ee:
+            counts[_OVERFLOW] = 1
+            share = max(entries_after - entries_before, 1)
+            need_vt = max(need_vt, (found_vt[c] * total) // share + 1)
+            need_ee = max(need_ee, (found_ee[c] * total) // share + 1)
+        if not counts[_OVERFLOW]:
+            _pack_rows(sc.vt_pairs, sc.vt_distance, sc.vt_rest_close, slot_vt, n_vt, found_vt[c])
+            _pack_rows(sc.ee_pairs, sc.ee_distance, sc.ee_rest_close, slot_ee, n_ee, found_ee[c])
+        n_vt += found_vt[c]
+        n_ee += found_ee[c]
     counts[_REBUILDS] += 1
-    if n_vt > cap_vt or n_ee > cap_ee:
-        counts[_OVERFLOW] = 1
+    if counts[_OVERFLOW]:
+        counts[_VT_COUNT] = max(n_vt, need_vt)
+        counts[_EE_COUNT] = max(n_ee, need_ee)
+    else:
+        counts[_VT_COUNT] = n_vt
+        counts[_EE_COUNT] = n_ee
 
 
 @njit(cache=True)
@@ -1086,6 +1236,27 @@ def cloth_edges(tri_indices: np.ndarray) -> np.ndarray:
     return np.unique(e, axis=0).astype(np.int32)
 
 
+def owned_items(tri_indices: np.ndarray, edge_indices: np.ndarray, vertex_count: int) -> np.ndarray:
+    """(T, 6) int32: the vertices (columns 0-2) and the edges (columns 3-5, rows of edge_indices)
+    whose first triangle is this one, each kind followed by -1s (see `SelfCollisionArrays.owned`)."""
+    tris = np.asarray(tri_indices, np.int64)
+    owned = np.full((len(tris), 6), -1, np.int32)
+    if len(tris) == 0:
+        return owned
+    corners = tris.ravel()  # triangle t holds corners 3t, 3t + 1, 3t + 2
+    _, first = np.unique(corners, return_index=True)
+    owned.reshape(-1)[(first // 3) * 6 + first % 3] = corners[first]
+    sides = np.sort(np.stack([tris, np.roll(tris, -1, axis=1)], axis=2), axis=2).reshape(-1, 2)
+    key = sides[:, 0] * max(vertex_count, 1) + sides[:, 1]
+    edge_key = edge_indices[:, 0].astype(np.int64) * max(vertex_count, 1) + edge_indices[:, 1]
+    _, first = np.unique(key, return_index=True)  # sorted keys: the same order as edge_indices
+    owned.reshape(-1)[(first // 3) * 6 + 3 + first % 3] = np.searchsorted(edge_key, key[first])
+    # Each kind's items first, then the -1s: a loop over them stops at the first -1.
+    owned[:, :3] = -np.sort(-owned[:, :3], axis=1)
+    owned[:, 3:] = -np.sort(-owned[:, 3:], axis=1)
+    return owned
+
+
 def _table_size(n: int) -> int:
     return 1 << max(4, int(2 * max(n, 1) - 1).bit_length())
 
@@ -1159,11 +1330,10 @@ class SelfCollision:
             item_pad=np.zeros(items),
             item_center=np.zeros((items, 3)),
             item_radius=np.zeros(items),
-            cell_start=np.zeros(_table_size(items) + 1, np.int64),
-            cell_entries=np.zeros((max(64, 8 * items), 3), np.int64),
-            grouped_entries=np.zeros((max(64, 8 * items), 2), np.int64),
-            grouped_boxes=np.zeros((max(64, 8 * items), 6)),
-            item_cell=np.zeros((items, 3), np.int64),
+            cell_start=np.zeros(_table_size(4 * len(tris)) + 1, np.int64),
+            cell_entries=np.zeros((max(64, 8 * len(tris)), 3), np.int64),
+            grouped_entries=np.zeros((max(64, 8 * len(tris)), 2), np.int64),
+            owned=owned_items(tris, edges, v),
             failsafe_pass=np.zeros(v, np.int32),
             failsafe_step=np.ones(v),
         )
@@ -1178,7 +1348,6 @@ class SelfCollision:
             a = a._replace(
                 cell_entries=np.zeros((rows, 3), np.int64),
                 grouped_entries=np.zeros((rows, 2), np.int64),
-                grouped_boxes=np.zeros((rows, 6)),
             )
         need = int(max(a.counts[_VT_COUNT], a.counts[_EE_COUNT]))
         capacity = max(a.vt_pairs.shape[0], int(1.5 * need) + 64)
