@@ -1,4 +1,5 @@
-"""Stages shared by the solvers: vertex normals, prediction with gravity and air drag, velocities."""
+"""Stages shared by the solvers: vertex normals, prediction with gravity and air drag, the contact
+stages, velocities."""
 
 from __future__ import annotations
 
@@ -7,12 +8,15 @@ import math
 from numba import njit, prange
 
 from clothsim.constraints import EPSILON_LENGTH
+from clothsim.contact import resolve_contacts
+from clothsim.self_collision import prevent_self_crossing, solve_self_contacts
 
 __all__ = [
     "accumulate_vertex_normals",
     "vertex_normals",
     "integrate_and_predict",
     "velocities_from_positions",
+    "resolve_all_contacts",
     "drag_normal_velocity",
     "FUSED_MULTIPLY_ADD",
 ]
@@ -110,6 +114,34 @@ def integrate_and_predict(q, qd, accel, inv_mass, normals, drag, dt, q_out, qd_o
         q_out[i, 0] = q[i, 0] + dt_r * v0
         q_out[i, 1] = q[i, 1] + dt_r * v1
         q_out[i, 2] = q[i, 2] + dt_r * v2
+
+
+@njit(cache=True)
+def resolve_all_contacts(
+    colliders, q_prev, q, inv_mass, thickness, contact_particle, contact_collider, contact_count, touched, sc
+):
+    """The contact stages of a substep, in place on q, in their order: self-contact proximity
+    (`clothsim.self_collision.solve_self_contacts`), collider contacts on the listed pairs
+    (`clothsim.contact.resolve_contacts`), then continuous self-collision, which must be the last
+    change to q (`clothsim.self_collision.prevent_self_crossing`; skipped when the first stage
+    overflowed its buffers, for the solver's `needs_retry` to repeat the substep). q_prev: the
+    substep's start positions; touched (V,) uint8 marks every particle moved; sc: the
+    `SelfCollisionArrays`."""
+    lists_ok = solve_self_contacts(q_prev, q, inv_mass, touched, sc)
+    if colliders.kind.shape[0] > 0:
+        resolve_contacts(
+            colliders,
+            q_prev,
+            q,
+            inv_mass,
+            thickness,
+            contact_particle,
+            contact_collider,
+            contact_count,
+            touched,
+        )
+    if lists_ok:
+        prevent_self_crossing(q_prev, q, inv_mass, touched, sc)
 
 
 @njit(cache=True, parallel=True)

@@ -37,14 +37,14 @@ import numpy as np
 from numba import njit, prange, uint64
 
 from clothsim.constraints import EPSILON_LENGTH, spring_force
-from clothsim.contact import detect_contacts, resolve_contacts
-from clothsim.self_collision import prevent_self_crossing, solve_self_contacts
+from clothsim.contact import detect_contacts
 from clothsim.solvers.base import Solver
 from clothsim.solvers.common import (
     FUSED_MULTIPLY_ADD,
     accumulate_vertex_normals,
     drag_normal_velocity,
     integrate_and_predict,
+    resolve_all_contacts,
 )
 
 __all__ = [
@@ -426,21 +426,18 @@ def mass_spring_substep(
     if not has_colliders and self_collision.enabled[0] == 0:
         return  # nothing moves a particle after the prediction
     touched[:] = 0
-    lists_ok = solve_self_contacts(q, q_out, inv_mass, touched, self_collision)
-    if has_colliders:
-        resolve_contacts(
-            colliders,
-            q,
-            q_out,
-            inv_mass,
-            thickness,
-            contact_particle,
-            contact_collider,
-            contact_count,
-            touched,
-        )
-    if lists_ok:
-        prevent_self_crossing(q, q_out, inv_mass, touched, self_collision)
+    resolve_all_contacts(
+        colliders,
+        q,
+        q_out,
+        inv_mass,
+        thickness,
+        contact_particle,
+        contact_collider,
+        contact_count,
+        touched,
+        self_collision,
+    )
     # The contact response is an impulse: the velocity of a moved particle is its displacement / dt.
     inv_dt = q.dtype.type(1.0 / dt)
     for i in range(q.shape[0]):

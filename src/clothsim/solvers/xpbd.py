@@ -50,13 +50,13 @@ from clothsim.constraints import (
     xpbd_delta_lambda,
     xpbd_distance_step,
 )
-from clothsim.contact import detect_contacts, resolve_contacts
-from clothsim.self_collision import prevent_self_crossing, solve_self_contacts
+from clothsim.contact import detect_contacts
 from clothsim.solvers.base import Solver
 from clothsim.solvers.common import (
     FUSED_MULTIPLY_ADD,
     accumulate_vertex_normals,
     integrate_and_predict,
+    resolve_all_contacts,
     velocities_from_positions,
 )
 
@@ -402,8 +402,7 @@ def xpbd_substep(
         bend_block_colors,
         dt,
     )
-    lists_ok = solve_self_contacts(q, q_out, inv_mass, touched, self_collision)
-    resolve_contacts(
+    resolve_all_contacts(
         colliders,
         q,
         q_out,
@@ -413,9 +412,8 @@ def xpbd_substep(
         contact_collider,
         contact_count,
         touched,
+        self_collision,
     )
-    if lists_ok:
-        prevent_self_crossing(q, q_out, inv_mass, touched, self_collision)
     velocities_from_positions(q, q_out, inv_mass, dt, qd_out)
 
 
