@@ -504,12 +504,6 @@ each writes its pairs into its own slice of the pair buffers (sized by its share
 and the slices are then packed in chunk order, so the lists do not depend on the thread count."""
 
 
-@njit(cache=True, inline="always")
-def _chunk_slot(total_entries, entries_before, capacity) -> int:
-    """Start of a chunk's slice in a pair buffer: its share of the buffer by entries before it."""
-    return (capacity * entries_before) // max(total_entries, 1)
-
-
 @njit(cache=True)
 def _bucket_pairs(g, order, p0, p1, vt0, vt1, ee0, ee1) -> tuple[int, int]:
     """List the close pairs that the triangle pairs of buckets order[p0:p1] own (see
@@ -690,25 +684,19 @@ def _build_lists(sc):
     # Chunks of about equal entry counts of the bucket order; chunk c searches the buckets
     # order[bucket[c]:bucket[c + 1]] and writes into its share of each pair buffer.
     order, before = _bucket_order(sc)
-    total = before[order.shape[0]]
-    bucket = np.searchsorted(before, (np.arange(_BUILD_CHUNKS + 1) * total) // _BUILD_CHUNKS)
+    searched = before[order.shape[0]]  # entries of the buckets searched (two or more entries)
+    bucket = np.searchsorted(before, (np.arange(_BUILD_CHUNKS + 1) * searched) // _BUILD_CHUNKS)
     bucket[0] = 0
     bucket[_BUILD_CHUNKS] = order.shape[0]
-    cap_vt, cap_ee = sc.vt_pairs.shape[0], sc.ee_pairs.shape[0]
+    # Chunk c's share of a pair buffer, by its share of the entries: rows slot[c] <= k < slot[c + 1].
+    slot_vt = (sc.vt_pairs.shape[0] * before[bucket]) // max(searched, 1)
+    slot_ee = (sc.ee_pairs.shape[0] * before[bucket]) // max(searched, 1)
     found_vt = np.zeros(_BUILD_CHUNKS, np.int64)
     found_ee = np.zeros(_BUILD_CHUNKS, np.int64)
     g = _grid_arrays(sc)
     for c in prange(_BUILD_CHUNKS):
-        entries_before, entries_after = before[bucket[c]], before[bucket[c + 1]]
         found_vt[c], found_ee[c] = _bucket_pairs(
-            g,
-            order,
-            bucket[c],
-            bucket[c + 1],
-            _chunk_slot(total, entries_before, cap_vt),
-            _chunk_slot(total, entries_after, cap_vt),
-            _chunk_slot(total, entries_before, cap_ee),
-            _chunk_slot(total, entries_after, cap_ee),
+            g, order, bucket[c], bucket[c + 1], slot_vt[c], slot_vt[c + 1], slot_ee[c], slot_ee[c + 1]
         )
     # Pack the slices in chunk order; a chunk whose slice was too small gives the buffer size
     # that would have made its slice big enough.
@@ -717,19 +705,14 @@ def _build_lists(sc):
     need_vt = 0
     need_ee = 0
     for c in range(_BUILD_CHUNKS):
-        entries_before, entries_after = before[bucket[c]], before[bucket[c + 1]]
-        slot_vt = _chunk_slot(total, entries_before, cap_vt)
-        slot_ee = _chunk_slot(total, entries_before, cap_ee)
-        room_vt = _chunk_slot(total, entries_after, cap_vt) - slot_vt
-        room_ee = _chunk_slot(total, entries_after, cap_ee) - slot_ee
-        if found_vt[c] > room_vt or found_ee[c] > room_ee:
+        if found_vt[c] > slot_vt[c + 1] - slot_vt[c] or found_ee[c] > slot_ee[c + 1] - slot_ee[c]:
             counts[_OVERFLOW] = 1
-            share = max(entries_after - entries_before, 1)
-            need_vt = max(need_vt, (found_vt[c] * total) // share + 1)
-            need_ee = max(need_ee, (found_ee[c] * total) // share + 1)
+            share = max(before[bucket[c + 1]] - before[bucket[c]], 1)
+            need_vt = max(need_vt, (found_vt[c] * searched) // share + 1)
+            need_ee = max(need_ee, (found_ee[c] * searched) // share + 1)
         if not counts[_OVERFLOW]:
-            _pack_rows(sc.vt_pairs, sc.vt_distance, sc.vt_rest_close, slot_vt, n_vt, found_vt[c])
-            _pack_rows(sc.ee_pairs, sc.ee_distance, sc.ee_rest_close, slot_ee, n_ee, found_ee[c])
+            _pack_rows(sc.vt_pairs, sc.vt_distance, sc.vt_rest_close, slot_vt[c], n_vt, found_vt[c])
+            _pack_rows(sc.ee_pairs, sc.ee_distance, sc.ee_rest_close, slot_ee[c], n_ee, found_ee[c])
         n_vt += found_vt[c]
         n_ee += found_ee[c]
     counts[_REBUILDS] += 1
