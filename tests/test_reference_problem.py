@@ -20,7 +20,7 @@ import pytest
 
 import clothsim
 from clothsim.scene import Scene, SceneError
-from clothsim.solvers.launch import LAUNCH_PROBE_INTERVAL, LaunchChooser
+from clothsim.solvers.launch import LAUNCH_PROBE_INTERVAL, LAUNCH_PROBE_INTERVAL_MAX, LaunchChooser
 from clothsim.solvers.mass_spring import (
     STENCIL_CHUNK,
     STENCIL_PARALLEL_CHUNKS,
@@ -241,6 +241,29 @@ def test_launch_chooser_follows_the_faster_mode():
     # serial within a few substeps of the stall, apart from the probes
     assert sum(modes[220:400]) <= 180 // LAUNCH_PROBE_INTERVAL + 1
     assert LaunchChooser(enabled=False).choose() is False
+
+
+def test_launch_chooser_probes_a_slow_mode_ever_more_rarely_and_returns_when_it_is_fast():
+    """Synthetic timings of a busy machine: parallel launches stall (50 ms against 0.7 ms on one
+    thread), so each probe of the parallel mode costs as much as 70 serial substeps. The probe
+    interval doubles from LAUNCH_PROBE_INTERVAL to LAUNCH_PROBE_INTERVAL_MAX: over 20000
+    substeps that is 5 probes to reach the cap and one per LAUNCH_PROBE_INTERVAL_MAX after it.
+    When the load goes (parallel 0.4 ms), the next probe switches back."""
+    chooser = LaunchChooser(enabled=True)
+    cost = {True: 50e-3, False: 0.7e-3}
+    modes = []
+    for step in range(30000):
+        if step == 20000:
+            cost[True] = 0.4e-3
+        mode = chooser.choose()
+        chooser.record(mode, cost[mode])
+        modes.append(mode)
+    doublings = (LAUNCH_PROBE_INTERVAL_MAX // LAUNCH_PROBE_INTERVAL).bit_length() - 1
+    assert sum(modes[4:20000]) <= doublings + 20000 // LAUNCH_PROBE_INTERVAL_MAX + 1
+    # parallel from the first probe after the load went, and no serial probe wins against it
+    back = 20000 + modes[20000:].index(True)
+    assert back - 20000 <= LAUNCH_PROBE_INTERVAL_MAX
+    assert sum(modes[back:]) >= (30000 - back) * (1 - 1 / LAUNCH_PROBE_INTERVAL)
 
 
 def test_stencil_falls_back_to_adjacency_for_a_mesh_cloth(tmp_path):
