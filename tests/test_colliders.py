@@ -11,7 +11,7 @@ import pytest
 import trimesh
 
 import clothsim
-from clothsim.colliders import build_colliders
+from clothsim.colliders import build_colliders, still_colliders
 from clothsim.keyframes import (
     Keyframes,
     quat_from_matrix,
@@ -585,3 +585,23 @@ def test_bad_pins_are_rejected_with_a_clear_error(tmp_path, body, words):
     assert message.startswith(str(tmp_path / "scene.toml")) and "[[pins]] #1" in message
     for word in words:
         assert word in message
+
+
+def test_still_colliders_are_those_whose_pose_the_substep_does_not_change():
+    """Contact measures a far particle's path in world axes, without the frame transforms, only
+    against a collider whose start and end poses in the substep are the same: a static one, or a
+    moving one at rest. A translating or a spinning collider maps the path differently at its two
+    ends."""
+    colliders = build_colliders(
+        [
+            SphereSpec(),
+            BoxSpec(velocity=(1.0, 0.0, 0.0)),
+            SphereSpec(angular_velocity=(0.0, 2.0, 0.0)),
+            PlaneSpec(),
+            BoxSpec(velocity=(0.0, 0.0, 0.0)),
+        ]
+    )
+    colliders.update(0.0, 0.01)
+    assert still_colliders(colliders.arrays.params) == 0b11001
+    colliders.update(0.01, 0.01)  # a substep of no length: nothing moves
+    assert still_colliders(colliders.arrays.params) == 0b11111

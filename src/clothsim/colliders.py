@@ -58,6 +58,8 @@ __all__ = [
     "cylinder_distance",
     "to_collider_frame",
     "from_collider_frame",
+    "still_colliders",
+    "world_path_length2",
     "PARAM_COUNT",
     "P_POSITION",
     "P_ROTATION",
@@ -421,6 +423,37 @@ def to_collider_frame(params, c, origin, rotation, x0, x1, x2):
         params[c, r + 1] * d0 + params[c, r + 4] * d1 + params[c, r + 7] * d2,
         params[c, r + 2] * d0 + params[c, r + 5] * d1 + params[c, r + 8] * d2,
     )
+
+
+_STILL_BITS = 63
+"""Colliders beyond this index never count as still (`still_colliders` packs them into an int64)."""
+
+
+@njit(cache=True)
+def still_colliders(params) -> int:
+    """Bit c set where collider c has the same pose at the substep's start and end (a static
+    collider, or a moving one at rest): the map into its frame is then one rigid motion, so a
+    particle's path in that frame is as long as in the world, and its length needs no transform."""
+    still = 0
+    for c in range(min(params.shape[0], _STILL_BITS)):
+        same = True
+        for k in range(3):
+            same &= params[c, P_POSITION + k] == params[c, P_POSITION_START + k]
+        for k in range(9):
+            same &= params[c, P_ROTATION + k] == params[c, P_ROTATION_START + k]
+        if same:
+            still |= 1 << c
+    return still
+
+
+@njit(cache=True, inline="always")
+def world_path_length2(q_prev, q, i) -> float:
+    """Squared length [m^2] of particle i's path q_prev[i] -> q[i] in world axes, in float64
+    like the collider-frame lengths (`still_colliders`)."""
+    d0 = float(q[i, 0]) - float(q_prev[i, 0])
+    d1 = float(q[i, 1]) - float(q_prev[i, 1])
+    d2 = float(q[i, 2]) - float(q_prev[i, 2])
+    return d0 * d0 + d1 * d1 + d2 * d2
 
 
 @njit(cache=True, inline="always")

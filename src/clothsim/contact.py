@@ -55,7 +55,9 @@ from clothsim.colliders import (
     from_collider_frame,
     shape_distance,
     shape_within,
+    still_colliders,
     to_collider_frame,
+    world_path_length2,
 )
 from clothsim.mesh_collider import clear_hint, query_stack
 
@@ -239,19 +241,26 @@ def detect_contacts(colliders, q, q_pred, thickness, contact_particle, contact_c
     n = q.shape[0]
     count_c = colliders.kind.shape[0]
     flags = np.zeros(n * count_c, np.uint8)
+    still = still_colliders(colliders.params)
     for chunk in prange((n + CHUNK_SIZE - 1) // CHUNK_SIZE):
         stack = query_stack()
         for i in range(chunk * CHUNK_SIZE, min(n, (chunk + 1) * CHUNK_SIZE)):
+            world_move = -1.0
             for c in range(count_c):
                 p = colliders.params
                 reach = thickness + p[c, P_THICKNESS]
-                a0, a1, a2 = to_collider_frame(
-                    p, c, P_POSITION_START, P_ROTATION_START, q[i, 0], q[i, 1], q[i, 2]
-                )
                 b0, b1, b2 = to_collider_frame(
                     p, c, P_POSITION, P_ROTATION, q_pred[i, 0], q_pred[i, 1], q_pred[i, 2]
                 )
-                move = math.sqrt((b0 - a0) ** 2 + (b1 - a1) ** 2 + (b2 - a2) ** 2)
+                if (still >> c) & 1:
+                    if world_move < 0.0:
+                        world_move = math.sqrt(world_path_length2(q, q_pred, i))
+                    move = world_move
+                else:
+                    a0, a1, a2 = to_collider_frame(
+                        p, c, P_POSITION_START, P_ROTATION_START, q[i, 0], q[i, 1], q[i, 2]
+                    )
+                    move = math.sqrt((b0 - a0) ** 2 + (b1 - a1) ** 2 + (b2 - a2) ** 2)
                 limit = reach + move + CONTACT_MARGIN_FACTOR * (reach + move)
                 if shape_within(colliders, c, b0, b1, b2, limit, stack):
                     flags[i * count_c + c] = 1
@@ -265,15 +274,16 @@ def detect_contacts(colliders, q, q_pred, thickness, contact_particle, contact_c
 
 
 @njit(cache=True, inline="always")
-def _resolve_particle(colliders, i, q_prev, q, thickness, contact_collider, k0, k1, stack):
+def _resolve_particle(colliders, i, q_prev, q, thickness, contact_collider, k0, k1, still, stack):
     """Resolve particle i against every collider, one after the other; contact_collider[k0:k1]
-    are the colliders detection listed for it (ascending). A particle that two or more
-    colliders moved gets a second, frictionless pass (see `resolve_contacts`). Returns how many
-    colliders moved it in the first pass."""
+    are the colliders detection listed for it (ascending); still: `still_colliders`. A particle
+    that two or more colliders moved gets a second, frictionless pass (see `resolve_contacts`).
+    Returns how many colliders moved it in the first pass."""
     first_pass = 0
     for sweep_pass in range(2):
         moved_count = 0
         k = k0
+        world_move2 = -1.0
         for c in range(colliders.kind.shape[0]):
             listed = k < k1 and contact_collider[k] == c
             if listed:
@@ -281,6 +291,12 @@ def _resolve_particle(colliders, i, q_prev, q, thickness, contact_collider, k0, 
             p = colliders.params
             reach = thickness + p[c, P_THICKNESS]
             if not listed:
+                if (still >> c) & 1:
+                    # The path is as long as in world axes: most particles stop here, untransformed.
+                    if world_move2 < 0.0:
+                        world_move2 = world_path_length2(q_prev, q, i)
+                    if world_move2 <= (UNLISTED_SAFE_MOVE * reach) ** 2:
+                        continue
                 a0, a1, a2 = to_collider_frame(
                     p, c, P_POSITION_START, P_ROTATION_START, q_prev[i, 0], q_prev[i, 1], q_prev[i, 2]
                 )
@@ -345,6 +361,14 @@ def resolve_contacts(
     n = q.shape[0]
     count = contact_count[0]
     listed_particles = contact_particle[:count]
+    count_c = colliders.kind.shape[0]
+    still = still_colliders(colliders.params)
+    # Most particles are far from every collider and listed for none: when every collider is
+    # still, a path shorter than UNLISTED_SAFE_MOVE times the smallest reach settles that at once.
+    all_still = count_c <= 63 and still == (1 << count_c) - 1
+    safe_move = np.inf
+    for c in range(count_c):
+        safe_move = min(safe_move, UNLISTED_SAFE_MOVE * (thickness + colliders.params[c, P_THICKNESS]))
     for chunk in prange((n + CHUNK_SIZE - 1) // CHUNK_SIZE):
         i0 = chunk * CHUNK_SIZE
         k = np.searchsorted(listed_particles, i0)
@@ -353,7 +377,11 @@ def resolve_contacts(
             k_end = k
             while k_end < count and contact_particle[k_end] == i:
                 k_end += 1
-            if inv_mass[i] != 0.0:
-                if _resolve_particle(colliders, i, q_prev, q, thickness, contact_collider, k, k_end, stack):
+            far = k_end == k and all_still and world_path_length2(q_prev, q, i) <= safe_move * safe_move
+            if inv_mass[i] != 0.0 and not far:
+                moved = _resolve_particle(
+                    colliders, i, q_prev, q, thickness, contact_collider, k, k_end, still, stack
+                )
+                if moved:
                     touched[i] = 1
             k = k_end
