@@ -390,9 +390,17 @@ def shape_distance(colliders, c, x0, x1, x2, max_distance, stack):
 def shape_within(colliders, c, x0, x1, x2, radius, stack):
     """True when the point x (collider frame) is closer than radius [m] to collider c's surface,
     or inside it. A mesh answers from the first triangle found within radius (a closed mesh's
-    deep inside, farther than radius from every triangle, reads as outside)."""
-    if colliders.kind[c] == _MESH:
-        p = colliders.params
+    deep inside, farther than radius from every triangle, reads as outside). A sphere and a plane
+    answer without the distance's square root and normal (the test detection runs on every
+    particle)."""
+    kind = colliders.kind[c]
+    p = colliders.params
+    if kind == _SPHERE:  # |x| - r < radius
+        reach = p[c, P_SHAPE] + radius
+        return reach > 0.0 and x0 * x0 + x1 * x1 + x2 * x2 < reach * reach
+    if kind == _PLANE:
+        return x0 * p[c, P_SHAPE] + x1 * p[c, P_SHAPE + 1] + x2 * p[c, P_SHAPE + 2] < radius
+    if kind == _MESH:
         return mesh_within(
             colliders.mesh_tri_vertices,
             colliders.mesh_bvh_bounds,
