@@ -269,20 +269,24 @@ def _radius_of_gyration(sim) -> float:
     return float(np.sqrt(np.sum(m * (q[:, 0] ** 2 + q[:, 2] ** 2)) / m.sum()))
 
 
-def test_drape_does_not_depend_on_the_resolution():
-    """The lecture's scene at 32x32, 64x64 and 128x128 (default solver and substeps), 3 s: the
-    cloth has settled over the sphere and onto the ground, and its radius of gyration about the
-    vertical axis, a measure of how far the drape spreads, agrees with the 128x128 one within 4 %.
+@pytest.mark.parametrize("solver", ["xpbd", "mass-spring"])
+def test_drape_does_not_depend_on_the_resolution(solver):
+    """The lecture's scene at 32x32, 64x64 and 128x128 (each solver with its default substeps),
+    3 s: the cloth has settled over the sphere and onto the ground, and its radius of gyration
+    about the vertical axis, a measure of how far the drape spreads, agrees with the 128x128 one
+    within 4 %.
 
     The material is given per area and per length (`clothsim.model`), so only the discretisation
-    changes; its error shrinks with the spacing h (measured: 3.0 % at 32x32, 0.6 % at 64x64), and
-    4 % is the issue's "a few per cent" with room for the coarsest grid. Self-collision is off: it
-    does not change this single-layer drape, and at 128x128 it would triple the test's time."""
+    changes; its error shrinks with the spacing h (measured: xpbd 3.0 % at 32x32 and 0.6 % at
+    64x64, mass-spring 2.7 % and 0.8 %), and 4 % is the issue's "a few per cent" with room for
+    the coarsest grid. Self-collision is off: it does not change this single-layer drape, and at
+    128x128 it would triple the test's time."""
     base = clothsim.load_scene(bundled_scene_path("sphere"))
     measure = {}
     for n in (32, 64, 128):
         cloth = replace(base.cloth, resolution=(n, n), self_collision=False)
-        scene = replace(base, cloth=cloth, simulation=replace(base.simulation, duration=3.0))
+        simulation = replace(base.simulation, duration=3.0, solver=solver)
+        scene = replace(base, cloth=cloth, simulation=simulation)
         sim = clothsim.Simulation(scene)
         for _ in range(scene.simulation.frame_count):
             sim.step_frame()
