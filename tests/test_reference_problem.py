@@ -225,17 +225,22 @@ def test_serial_and_parallel_stencil_give_the_same_bits():
     assert results[0] == results[1]
 
 
+def _chosen_modes(steps: int, cost: dict, change_at: int, changed: dict) -> list[bool]:
+    """The modes a `LaunchChooser` picks over `steps` substeps that take cost[mode] seconds, and
+    changed[mode] from substep change_at on (synthetic timings)."""
+    chooser = LaunchChooser(enabled=True)
+    modes = []
+    for step in range(steps):
+        now = cost if step < change_at else changed
+        mode = chooser.choose()
+        chooser.record(mode, now[mode])
+        modes.append(mode)
+    return modes
+
+
 def test_launch_chooser_follows_the_faster_mode():
     """Synthetic timings: parallel 1 ms and serial 3 ms, then the parallel launches stall (8 ms)."""
-    chooser = LaunchChooser(enabled=True)
-    cost = {True: 1e-3, False: 3e-3}
-    modes = []
-    for step in range(400):
-        if step == 200:
-            cost[True] = 8e-3
-        mode = chooser.choose()
-        chooser.record(mode, cost[mode])
-        modes.append(mode)
+    modes = _chosen_modes(400, {True: 1e-3, False: 3e-3}, 200, {True: 8e-3, False: 3e-3})
     # mostly parallel while it is faster (one probe of the other mode every LAUNCH_PROBE_INTERVAL)
     assert sum(modes[20:200]) >= 180 - 180 // LAUNCH_PROBE_INTERVAL - 1
     # serial within a few substeps of the stall, apart from the probes
@@ -249,15 +254,7 @@ def test_launch_chooser_probes_a_slow_mode_ever_more_rarely_and_returns_when_it_
     interval doubles from LAUNCH_PROBE_INTERVAL to LAUNCH_PROBE_INTERVAL_MAX: over 20000
     substeps that is 5 probes to reach the cap and one per LAUNCH_PROBE_INTERVAL_MAX after it.
     When the load goes (parallel 0.4 ms), the next probe switches back."""
-    chooser = LaunchChooser(enabled=True)
-    cost = {True: 50e-3, False: 0.7e-3}
-    modes = []
-    for step in range(30000):
-        if step == 20000:
-            cost[True] = 0.4e-3
-        mode = chooser.choose()
-        chooser.record(mode, cost[mode])
-        modes.append(mode)
+    modes = _chosen_modes(30000, {True: 50e-3, False: 0.7e-3}, 20000, {True: 0.4e-3, False: 0.7e-3})
     doublings = (LAUNCH_PROBE_INTERVAL_MAX // LAUNCH_PROBE_INTERVAL).bit_length() - 1
     assert sum(modes[4:20000]) <= doublings + 20000 // LAUNCH_PROBE_INTERVAL_MAX + 1
     # parallel from the first probe after the load went, and no serial probe wins against it
