@@ -12,6 +12,7 @@ import trimesh
 
 import clothsim
 from clothsim.colliders import build_colliders, still_colliders
+from clothsim.contact import resolve_contacts
 from clothsim.keyframes import (
     Keyframes,
     quat_from_matrix,
@@ -605,3 +606,36 @@ def test_still_colliders_are_those_whose_pose_the_substep_does_not_change():
     assert still_colliders(colliders.arrays.params) == 0b11001
     colliders.update(0.01, 0.01)  # a substep of no length: nothing moves
     assert still_colliders(colliders.arrays.params) == 0b11111
+
+
+@pytest.mark.parametrize("moving", [False, True])
+def test_response_keeps_out_a_particle_that_detection_did_not_list(moving):
+    """Detection lists particles from their predicted positions; one that the constraints then
+    carried far (here from 5 cm above the sphere to 2 cm inside it, listed for nothing) is swept
+    at response all the same, against a still or a moving sphere, and ends at the reach from the
+    surface; a far particle that barely moved is left alone."""
+    thickness = 0.004
+    velocity = (0.0, 0.0, 0.1) if moving else (0.0, 0.0, 0.0)
+    colliders = build_colliders([SphereSpec(radius=0.3, friction=0.0, velocity=velocity)])
+    colliders.update(0.0, 1e-3)
+    assert still_colliders(colliders.arrays.params) == (0 if moving else 1)
+    q_prev = np.array([[0.0, 0.35, 0.0], [1.0, 1.0, 1.0]], np.float32)
+    q = np.array([[0.0, 0.28, 0.0], [1.0, 1.00001, 1.0]], np.float32)
+    far = q[1].copy()
+    touched = np.zeros(2, np.uint8)
+    nothing = np.zeros(1, np.int32)
+    resolve_contacts(
+        colliders.arrays,
+        q_prev,
+        q,
+        np.ones(2, np.float32),
+        thickness,
+        nothing,
+        nothing,
+        np.zeros(1, np.int64),
+        touched,
+    )
+    assert touched.tolist() == [1, 0]
+    d, _ = colliders.signed_distance(q)
+    assert d[0] == pytest.approx(thickness, abs=1e-6)  # float32 coordinates of order 0.3 m
+    np.testing.assert_array_equal(q[1], far)
