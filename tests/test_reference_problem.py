@@ -248,6 +248,14 @@ def test_launch_chooser_follows_the_faster_mode():
     assert LaunchChooser(enabled=False).choose() is False
 
 
+def test_launch_chooser_keeps_probing_a_mode_that_is_close():
+    """Parallel 1.0 ms against serial 1.2 ms is within the noise of a shared machine: the serial
+    probes stay LAUNCH_PROBE_INTERVAL substeps apart instead of thinning out."""
+    cost = {True: 1.0e-3, False: 1.2e-3}
+    modes = _chosen_modes(3200, cost, 3200, cost)
+    assert sum(not m for m in modes[4:]) == pytest.approx(3196 / LAUNCH_PROBE_INTERVAL, abs=2)
+
+
 def test_launch_chooser_probes_a_slow_mode_ever_more_rarely_and_returns_when_it_is_fast():
     """Synthetic timings of a busy machine: parallel launches stall (50 ms against 0.7 ms on one
     thread), so each probe of the parallel mode costs as much as 70 serial substeps. The probe

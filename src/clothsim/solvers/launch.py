@@ -6,6 +6,7 @@ __all__ = [
     "LaunchChooser",
     "LAUNCH_PROBE_INTERVAL",
     "LAUNCH_PROBE_INTERVAL_MAX",
+    "LAUNCH_CLEARLY_SLOWER",
     "LAUNCH_AVERAGE_WEIGHT",
 ]
 
@@ -14,7 +15,11 @@ LAUNCH_PROBE_INTERVAL = 32
 it faster (and at the start) ..."""
 
 LAUNCH_PROBE_INTERVAL_MAX = 1024
-"""... doubling after every probe that finds it slower, up to this many substeps."""
+"""... doubling after every probe that finds it clearly slower, up to this many substeps."""
+
+LAUNCH_CLEARLY_SLOWER = 1.5
+"""A probe this many times slower than the average of the mode in use is clearly slower; a
+closer one (within the noise of a shared machine) keeps the interval at LAUNCH_PROBE_INTERVAL."""
 
 LAUNCH_AVERAGE_WEIGHT = 0.25
 """Weight of the newest substep time in `LaunchChooser`'s exponential average of the mode in use."""
@@ -31,12 +36,13 @@ class LaunchChooser:
     substep time of the mode in use is tracked (an exponential average, weight
     LAUNCH_AVERAGE_WEIGHT) and, to follow a change of load, the other mode is run once (a probe)
     every `interval` substeps. A probe that is faster than the average of the mode in use
-    switches to its mode; one that is slower doubles the interval, from LAUNCH_PROBE_INTERVAL up
-    to LAUNCH_PROBE_INTERVAL_MAX, since on a busy machine a probe of the parallel mode can cost
-    more than the dozens of substeps between probes (the 47 ms above, every 32 substeps, doubled
-    the average substep). The two modes compute identically (no kernel's split of the work
-    depends on the thread count), so the choice never changes a result, only the wall time. The
-    first substep of each mode (compilation or cache loading) is not counted.
+    switches to its mode; one that is clearly slower (LAUNCH_CLEARLY_SLOWER) doubles the
+    interval, from LAUNCH_PROBE_INTERVAL up to LAUNCH_PROBE_INTERVAL_MAX, since on a busy machine
+    a probe of the parallel mode can cost more than the dozens of substeps between probes (the
+    47 ms above, every 32 substeps, doubled the average substep); a close one keeps it short.
+    The two modes compute identically (no kernel's split of the work depends on the thread
+    count), so the choice never changes a result, only the wall time. The first substep of each
+    mode (compilation or cache loading) is not counted.
 
     Attributes:
         enabled: False (one chunk, or one thread) always chooses serial.
@@ -81,7 +87,7 @@ class LaunchChooser:
         if self._probing:
             self._probing = False
             self.cost[parallel] = seconds  # the mode's old average is stale
-            if seconds > self.cost[not parallel]:
+            if seconds > LAUNCH_CLEARLY_SLOWER * self.cost[not parallel]:
                 self.interval = min(2 * self.interval, LAUNCH_PROBE_INTERVAL_MAX)
             else:
                 self.interval = LAUNCH_PROBE_INTERVAL
