@@ -80,6 +80,9 @@ __all__ = [
     "owned_items",
     "SELF_CONTACT_ITERATIONS",
     "SKIN_MIN_FACTOR",
+    "SKIN_COARSE_FACTOR",
+    "SKIN_GAP_FRACTION",
+    "skin_floor",
     "SKIN_GROWTH",
     "CCD_GAP_FACTOR",
     "CCD_SEPARATION",
@@ -91,7 +94,14 @@ SELF_CONTACT_ITERATIONS = 2
 """Gauss-Seidel passes over the self-contact pairs per substep."""
 
 SKIN_MIN_FACTOR = 1.0
-"""Smallest skin (twice the half-skin) of a vertex, in multiples of the thickness."""
+"""Smallest skin (twice the half-skin) of a vertex, in multiples of the thickness ..."""
+
+SKIN_COARSE_FACTOR = 1.5
+"""... raised up to this many where the mesh leaves room for it (`skin_floor`)."""
+
+SKIN_GAP_FRACTION = 0.9
+"""`skin_floor` keeps the reach (thickness plus two half-skins) below this fraction of the rest
+distance between the nearest primitives that share no vertex."""
 
 SKIN_GROWTH = 4.0
 """A vertex's half-skin, in multiples of its displacement (relative to the cloth's mean motion)
@@ -160,6 +170,7 @@ class SelfCollisionArrays(NamedTuple):
         build_q: positions [m] at which the lists were built, shape (V, 3), float64.
         deviation: displacement [m] of each vertex from build_q relative to the mean, (V,), float64.
         skin: half-skin [m] of each vertex: the lists stay valid while deviation <= skin, (V,).
+        skin_min: the smallest half-skin [m] (`skin_floor`), shape (1,), float64.
         vt_pairs: (vertex, triangle) candidates, shape (capacity, 2), int32.
         vt_distance: their distance [m] at build_q, shape (capacity,), float64.
         vt_rest_close: 1 where the pair is closer than thickness at rest, 0 where not, 2 until it
@@ -197,6 +208,7 @@ class SelfCollisionArrays(NamedTuple):
     build_q: np.ndarray
     deviation: np.ndarray
     skin: np.ndarray
+    skin_min: np.ndarray
     vt_pairs: np.ndarray
     vt_distance: np.ndarray
     vt_rest_close: np.ndarray
@@ -760,7 +772,7 @@ def _ensure_lists(q_prev, q, sc) -> bool:
         for d in range(3):
             m[d] += q[i, d] - q_prev[i, d]
     m /= v_count
-    smallest = 0.5 * SKIN_MIN_FACTOR * sc.thickness[0]
+    smallest = sc.skin_min[0]
     for i in range(v_count):
         s = 0.0
         for d in range(3):
@@ -1240,6 +1252,34 @@ def owned_items(tri_indices: np.ndarray, edge_indices: np.ndarray, vertex_count:
     return owned
 
 
+def skin_floor(rest_q: np.ndarray, tri_indices: np.ndarray, thickness: float) -> float:
+    """The smallest half-skin [m] of a vertex: half of SKIN_MIN_FACTOR times the thickness, raised
+    towards half of SKIN_COARSE_FACTOR times it as far as the reach (thickness plus two half-skins)
+    stays below SKIN_GAP_FRACTION of the median triangle altitude at rest. That altitude is the
+    rest distance of the nearest primitives that share no vertex (a vertex across an edge from a
+    triangle: spacing / sqrt 2 on a grid). A longer skin keeps the lists valid for more substeps;
+    one that reaches across that gap lists every rest neighbour, which every substep then scans.
+
+    Measured (one run each, alternated): the lecture's first 1.5 s at 64 x 64, 6.4 / 5.0 s with
+    SKIN_MIN_FACTOR everywhere against 5.4 / 4.0 s with 1.5 (rebuilds 509 -> 398) and 5.9 / 5.3 s
+    with 2.0, whose reach crosses the gap (the lists grew from 6.3 to 34 thousand pairs); the
+    pile's first 0.5 s at 64 x 64, self-collision 5.6 -> 4.1 ms per substep (rebuilds 406 -> 236);
+    at 128 x 128, where the gap is narrower than the thickness, 1.5 cost 20 % more (5.4 -> 6.5 ms).
+    """
+    low = 0.5 * SKIN_MIN_FACTOR * thickness
+    if len(tri_indices) == 0:
+        return low
+    a, b, c = (rest_q[tri_indices[:, k]] for k in range(3))
+    area2 = np.linalg.norm(np.cross(b - a, c - a), axis=1)  # twice the area
+    longest = np.max(
+        [np.linalg.norm(b - a, axis=1), np.linalg.norm(c - b, axis=1), np.linalg.norm(a - c, axis=1)], axis=0
+    )
+    altitude = float(np.median(area2 / np.maximum(longest, _TINY)))
+    return float(
+        np.clip(0.5 * (SKIN_GAP_FRACTION * altitude - thickness), low, 0.5 * SKIN_COARSE_FACTOR * thickness)
+    )
+
+
 def _table_size(n: int) -> int:
     return 1 << max(4, int(2 * max(n, 1) - 1).bit_length())
 
@@ -1299,6 +1339,7 @@ class SelfCollision:
             build_q=rest.copy(),
             deviation=np.zeros(v),
             skin=np.zeros(v),
+            skin_min=np.array([skin_floor(rest, tris, thickness)]),
             vt_pairs=np.zeros((capacity, 2), np.int32),
             vt_distance=np.zeros(capacity),
             vt_rest_close=np.zeros(capacity, np.uint8),
