@@ -59,6 +59,7 @@ __all__ = [
     "to_collider_frame",
     "from_collider_frame",
     "still_colliders",
+    "STILL_BITS",
     "world_path_length2",
     "PARAM_COUNT",
     "P_POSITION",
@@ -433,8 +434,9 @@ def to_collider_frame(params, c, origin, rotation, x0, x1, x2):
     )
 
 
-_STILL_BITS = 63
-"""Colliders beyond this index never count as still (`still_colliders` packs them into an int64)."""
+STILL_BITS = 63
+"""Colliders from this index on never count as still (`still_colliders` packs the flags into an
+int64)."""
 
 
 @njit(cache=True)
@@ -443,7 +445,7 @@ def still_colliders(params) -> int:
     collider, or a moving one at rest): the map into its frame is then one rigid motion, so a
     particle's path in that frame is as long as in the world, and its length needs no transform."""
     still = 0
-    for c in range(min(params.shape[0], _STILL_BITS)):
+    for c in range(min(params.shape[0], STILL_BITS)):
         same = True
         for k in range(3):
             same &= params[c, P_POSITION + k] == params[c, P_POSITION_START + k]

@@ -12,7 +12,9 @@ path of length L ending at distance d stays farther than d - L from the surface 
 pair is skipped only when d - L exceeds the reach by a margin (`CONTACT_MARGIN_FACTOR`) meant to
 cover the constraint corrections made after detection. The guarantee does not rest on that
 margin: a particle that the constraints carried farther than it could go unnoticed is checked
-again at response (`UNLISTED_SAFE_MOVE`).
+again at response (`UNLISTED_SAFE_MOVE`). Most particles of a cloth are far from every collider
+and settled by the length of their path alone; against a collider whose pose the substep does not
+change, that length is the same in world axes and needs no transform (`still_colliders`).
 
 Response (`resolve_contacts`, after the solver's constraint or force stage) follows each listed
 pair's final path. A path that provably stays clear of the surface itself (end distance minus
@@ -51,6 +53,7 @@ from clothsim.colliders import (
     P_ROTATION,
     P_ROTATION_START,
     P_THICKNESS,
+    STILL_BITS,
     ColliderSet,
     from_collider_frame,
     shape_distance,
@@ -365,7 +368,7 @@ def resolve_contacts(
     still = still_colliders(colliders.params)
     # Most particles are far from every collider and listed for none: when every collider is
     # still, a path shorter than UNLISTED_SAFE_MOVE times the smallest reach settles that at once.
-    all_still = count_c <= 63 and still == (1 << count_c) - 1
+    all_still = count_c <= STILL_BITS and still == (1 << count_c) - 1
     safe_move = np.inf
     for c in range(count_c):
         safe_move = min(safe_move, UNLISTED_SAFE_MOVE * (thickness + colliders.params[c, P_THICKNESS]))
