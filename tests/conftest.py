@@ -7,9 +7,32 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from clothsim.cloth import ClothTopology
 from clothsim.scene import ClothSpec, PlaneSpec, Scene, SimulationSettings, SolverName, SphereSpec
 
 SOLVERS = [SolverName.XPBD, SolverName.MASS_SPRING]
+
+
+def hand_topology(rest_q, tri_indices, *, stretch=None, bend=None) -> ClothTopology:
+    """A hand-made mesh topology (vertex areas 1 m^2, no shear or bending springs): stretch
+    springs (S, 2) of weight 1 and dihedral elements (B, 4) of weight 1, none where not given."""
+    stretch = np.zeros((0, 2), np.int32) if stretch is None else np.asarray(stretch, np.int32)
+    bend = np.zeros((0, 4), np.int32) if bend is None else np.asarray(bend, np.int32)
+    return ClothTopology(
+        rest_q=np.asarray(rest_q, np.float64),
+        tri_indices=np.asarray(tri_indices, np.int32),
+        vertex_area=np.ones(len(rest_q)),
+        stretch_indices=stretch,
+        stretch_weight=np.ones(len(stretch)),
+        shear_indices=np.zeros((0, 2), np.int32),
+        shear_weight=np.zeros(0),
+        bend_spring_indices=np.zeros((0, 2), np.int32),
+        bend_spring_half_length=np.zeros(0),
+        bend_indices=bend,
+        bend_weight=np.ones(len(bend)),
+        grid_shape=None,
+        shear_in_stretch=True,
+    )
 
 
 def small_scene(

@@ -18,10 +18,9 @@ import math
 import numba
 import numpy as np
 import pytest
-from conftest import small_scene
+from conftest import hand_topology, small_scene
 
 import clothsim
-from clothsim.cloth import ClothTopology
 from clothsim.constraints import dihedral_angle, dihedral_angle_and_gradient
 from clothsim.materials import Material
 from clothsim.model import BEND_FLAT_ANGLE, build_model
@@ -263,21 +262,7 @@ def reference_mass_spring_substep(model, q, qd, dt):
 
 def _hinge_model(x):
     """The model of one hinge (edge x0-x1, wings x2, x3), built through an OBJ-like topology."""
-    topology = ClothTopology(
-        rest_q=x,
-        tri_indices=np.array([[0, 1, 2], [1, 0, 3]], np.int32),
-        vertex_area=np.ones(4),
-        stretch_indices=np.zeros((0, 2), np.int32),
-        stretch_weight=np.zeros(0),
-        shear_indices=np.zeros((0, 2), np.int32),
-        shear_weight=np.zeros(0),
-        bend_spring_indices=np.zeros((0, 2), np.int32),
-        bend_spring_half_length=np.zeros(0),
-        bend_indices=np.array([[0, 1, 2, 3]], np.int32),
-        bend_weight=np.ones(1),
-        grid_shape=None,
-        shear_in_stretch=True,
-    )
+    topology = hand_topology(x, [[0, 1, 2], [1, 0, 3]], bend=[[0, 1, 2, 3]])
     return build_model(topology, Material(), dtype=np.float64)
 
 

@@ -10,11 +10,10 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from conftest import SOLVERS, lecture_scene, signed_distances, small_scene
+from conftest import SOLVERS, hand_topology, lecture_scene, signed_distances, small_scene
 
 import clothsim
 from clothsim.cli import bundled_scene_path
-from clothsim.cloth import ClothTopology
 from clothsim.colliders import build_colliders
 from clothsim.contact import Contacts
 from clothsim.materials import Material
@@ -65,21 +64,7 @@ def _one_spring_model(k: float, m: float, length: float, damping_ratio: float):
     """Two particles joined by one spring, the top one pinned (inverse mass 0)."""
     q = np.array([[0.0, 1.0, 0.0], [0.0, 1.0 - length, 0.0]])
     tris = np.array([[0, 1, 0]], np.int32)  # unused: no drag, no bending
-    topo = ClothTopology(
-        rest_q=q,
-        tri_indices=tris,
-        vertex_area=np.array([1.0, 1.0]),
-        stretch_indices=np.array([[0, 1]], np.int32),
-        stretch_weight=np.array([1.0]),
-        shear_indices=np.zeros((0, 2), np.int32),
-        shear_weight=np.zeros(0),
-        bend_spring_indices=np.zeros((0, 2), np.int32),
-        bend_spring_half_length=np.zeros(0),
-        bend_indices=np.zeros((0, 4), np.int32),
-        bend_weight=np.zeros(0),
-        grid_shape=None,
-        shear_in_stretch=True,
-    )
+    topo = hand_topology(q, tris, stretch=[[0, 1]])
     # Rayleigh damping c = beta k with beta = 2 zeta sqrt(m / k): damping ratio zeta.
     beta = 2 * damping_ratio * math.sqrt(m / k)
     material = Material(
