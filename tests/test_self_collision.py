@@ -21,11 +21,15 @@ from clothsim.model import build_model
 from clothsim.scene import ClothSpec, Scene, SimulationSettings, SolverName, SphereSpec, grid_pin_names
 from clothsim.self_collision import (
     CCD_GAP_FACTOR,
+    SKIN_COARSE_FACTOR,
+    SKIN_GAP_FRACTION,
+    SKIN_MIN_FACTOR,
     SelfCollision,
     _build_lists,
     point_triangle_closest,
     prevent_self_crossing,
     segment_segment_closest,
+    skin_floor,
     solve_self_contacts,
 )
 
@@ -118,6 +122,31 @@ def _two_sheets(n: int = 8, gap: float = 0.02, size: float = 0.2):
     vertices = np.concatenate([lower.rest_q, upper.rest_q])
     faces = np.concatenate([lower.tri_indices, upper.tri_indices + len(lower.rest_q)])
     return vertices, faces, np.arange(len(lower.rest_q))
+
+
+@pytest.mark.parametrize("n", [32, 64, 80, 128, 256])
+def test_skin_floor_stays_inside_the_rest_gap_of_the_mesh(n):
+    """The smallest half-skin of a 1 m grid of n x n vertices: a right triangle of legs h has the
+    altitude h / sqrt 2, the rest distance of a vertex from the triangle across the diagonal, and
+    the reach (thickness plus two half-skins) stays below SKIN_GAP_FRACTION of it wherever the
+    floor is above its minimum; never below half SKIN_MIN_FACTOR thicknesses, never above half
+    SKIN_COARSE_FACTOR."""
+    topology = grid_cloth((1.0, 1.0), (n, n), (0.0, 0.0, 0.0))
+    half = skin_floor(topology.rest_q, topology.tri_indices, THICKNESS)
+    low, high = 0.5 * SKIN_MIN_FACTOR * THICKNESS, 0.5 * SKIN_COARSE_FACTOR * THICKNESS
+    assert low <= half <= high
+    altitude = 1.0 / (n - 1) / math.sqrt(2.0)
+    if half > low:
+        assert THICKNESS + 2.0 * half <= SKIN_GAP_FRACTION * altitude * (1.0 + 1e-12)
+    if half < high:
+        assert half == low or THICKNESS + 2.0 * half == pytest.approx(SKIN_GAP_FRACTION * altitude)
+    # 4 mm cotton: the coarse grids get the larger skin, the fine ones keep the smallest
+    if n <= 64:
+        assert half == high
+    elif n >= 96:
+        assert half == low
+    else:
+        assert low < half < high
 
 
 def test_sheets_pushed_together_stay_a_thickness_apart():
