@@ -186,15 +186,15 @@ def _tolerances(precision, model, q, qd, dt):
 @pytest.mark.parametrize("layout", ["stencil", "adjacency"])
 @pytest.mark.parametrize(
     "shape",
-    [(7, 5), (130, 70)],
-    ids=["7x5-serial", "130x70-parallel"],
+    [(7, 5), (190, 110)],
+    ids=["7x5-serial", "190x110-parallel"],
 )
 def test_fast_mass_spring_step_equals_the_numpy_step(precision, layout, shape):
-    """Non-square grids, so that a swapped nx and nz would show; 130 x 70 = 9100 particles is
+    """Non-square grids, so that a swapped nx and nz would show; 190 x 110 = 20900 particles is
     more than STENCIL_PARALLEL_CHUNKS chunks, with chunk boundaries in the middle of rows."""
     scene = reference_scene(*shape, precision=precision)
     sim = clothsim.Simulation(scene)
-    if shape == (130, 70):
+    if shape == (190, 110):
         assert sim.model.particle_count > STENCIL_PARALLEL_CHUNKS * STENCIL_CHUNK
     sim.solver = MassSpringSolver(sim.model, layout=layout)
     assert sim.solver.layout == layout
@@ -216,7 +216,7 @@ def test_serial_and_parallel_stencil_give_the_same_bits():
     """`LaunchChooser` may switch modes at any substep: that must never change a result."""
     results = []
     for parallel in (False, True):
-        sim = clothsim.Simulation(reference_scene(130, 70))
+        sim = clothsim.Simulation(reference_scene(190, 110))
         _jittered(sim, np.random.default_rng(5))
         sim.solver.launch = LaunchChooser(enabled=True, forced=parallel)
         for _ in range(3):

@@ -10,23 +10,23 @@ A substep: forces -> integrate velocities -> predict positions -> detect contact
 resolve contacts -> self-crossing failsafe (`clothsim.self_collision`) -> velocities of the
 particles that contact moved.
 
-The force stage gathers: every particle sums the forces of its own springs, so each spring is
-evaluated once from each end, the particles run in parallel without colours or atomics, and the
-result does not depend on the thread count. Two layouts of the same springs:
+The force stage runs without colours or atomics, and its result does not depend on the thread
+count. Two layouts of the same springs:
 
 - a grid cloth (`grid_stencil`): six spring directions (di, dj) (stretch x and z, both shear
   diagonals, bend x and z), each a (V,) row of rest length, stiffness and damping, zero where a
-  particle has no spring that way. The other end of direction s is particle i +- offset[s], so the
+  particle has no spring that way. The other end of direction s is particle i + offset[s], so the
   loop over a chunk of particles reads positions with unit stride and compiles to SIMD (AVX-512
-  on the benchmark machine, ~4x the scalar gather); the same rows serve both ends of a spring
-  (the spring from i - offset is row s at i - offset).
+  on the benchmark machine, ~4x the scalar gather). Each spring is evaluated once, into a row of
+  forces that both ends then add with opposite signs (`_stencil_chunk`).
 - any other cloth (`spring_adjacency`): a CSR list of each particle's springs (indices, rest
-  length, stiffness, damping), a scalar gather.
+  length, stiffness, damping), a scalar gather that evaluates every spring from each end.
 
 On the grid the forces and the integration run fused, chunk by chunk (`STENCIL_CHUNK`
-particles, whose force sums stay in a small scratch row in cache), in one parallel launch per
-substep; a cloth of one chunk runs serially (a launch costs more than its work). Nothing is
-allocated per substep, and a substep without colliders or self-collision skips those stages.
+particles, whose forces and force sums stay in small scratch rows in cache), in one parallel
+launch per substep; a cloth of one chunk runs serially (a launch costs more than its work).
+Nothing is allocated per substep, and a substep without colliders or self-collision skips those
+stages.
 """
 
 from __future__ import annotations
@@ -61,10 +61,12 @@ MASS_SPRING_STABILITY_SAFETY = 0.8
 PARTICLE_CHUNK = 256
 """Particles per parallel work item of the force stage (adjacency layout)."""
 
-STENCIL_CHUNK = 4096
-"""Particles per work item of the grid stencil. Its force sums (48 KiB in float32) stay in L1/L2,
-and a chunk reads the rows two above and below it again: at 512 x 512, 1024-particle chunks
-(two rows) took 1.5x as long as 4096 (measured; 2048 to 16384 are within noise)."""
+STENCIL_CHUNK = 8192
+"""Particles per work item of the grid stencil. Its forces and force sums (6 rows of float32,
+~200 KiB with the reach below it) stay in L2. A chunk evaluates the springs that reach into it
+from below again (up to two grid rows per direction, `_stencil_chunk`), so larger chunks waste
+less: at 512 x 512, two threads, 8192 took 0.88x the time of 4096 and 16384 about the same as
+8192 (measured, noisy); at 128 x 128, 16384 would leave one chunk and one thread."""
 
 STENCIL_PARALLEL_CHUNKS = 2
 """Fewest stencil chunks for which the grid solver tries parallel substeps at all
@@ -205,27 +207,22 @@ def grid_stencil(model) -> tuple[np.ndarray, ...] | None:
 
 
 @njit(cache=True, error_model="numpy", fastmath=FUSED_MULTIPLY_ADD, inline="always")
-def _gather_direction(qf, qdf, rest, stiffness, damping, acc, chunk, first, last, forward, offset):
-    """Add to acc the forces on particles first:last of one direction's springs (`spring_force`,
-    Provot 1995: f d with f = (k (L - rest) L + c d . (v_j - v_i)) / L^2, d = x_j - x_i).
+def _direction_forces(qf, qdf, rest, stiffness, damping, forces, first, count, offset):
+    """The forces of the springs from particles first:first + count along one direction
+    (`spring_force`, Provot 1995: f d with f = (k (L - rest) L + c d . (v_j - v_i)) / L^2,
+    d = x_j - x_i, x_j the particle i + offset, parameters row[i]): the force on particle i goes
+    to column i - first of forces (rows x, y, z).
 
-    qf, qdf: positions and velocities flattened to (3 V,); acc: (3 * STENCIL_CHUNK,) force sums
-    of the chunk starting at particle `chunk`. forward: the other end is i + offset and the
-    parameters are row[i]; else the other end is i - offset and the parameters are row[i - offset]
-    (the same spring seen from its far end). Unsigned indices and unit strides: no wraparound
-    checks, so the loop compiles to SIMD.
+    qf, qdf: positions and velocities flattened to (3 V,). Unit strides, unsigned indices (no
+    wraparound checks) and three rows written: the loop compiles to SIMD.
     """
+    fx, fy, fz = forces
     zero = qf.dtype.type(0.0)
     tiny = qf.dtype.type(EPSILON_LENGTH * EPSILON_LENGTH)
     one, two, three = uint64(1), uint64(2), uint64(3)
-    up = offset if forward else uint64(0)
-    down = uint64(0) if forward else offset
-    for t in range(uint64(last - first)):
-        i = uint64(first) + t
-        p = i - down
-        a = three * i
-        b = three * (i + up - down)
-        c = three * (i - uint64(chunk))
+    for t in range(count):
+        i = first + t
+        a, b = three * i, three * (i + offset)
         dx = qf[b] - qf[a]
         dy = qf[b + one] - qf[a + one]
         dz = qf[b + two] - qf[a + two]
@@ -235,12 +232,26 @@ def _gather_direction(qf, qdf, rest, stiffness, damping, acc, chunk, first, last
         length2 = dx * dx + dy * dy + dz * dz
         length = math.sqrt(length2)
         f = (
-            stiffness[p] * (length - rest[p]) * length + damping[p] * (dx * ux + dy * uy + dz * uz)
+            stiffness[i] * (length - rest[i]) * length + damping[i] * (dx * ux + dy * uy + dz * uz)
         ) / length2
         f = f if length2 >= tiny else zero  # coincident ends: no direction, no force
-        acc[c] += f * dx
-        acc[c + one] += f * dy
-        acc[c + two] += f * dz
+        fx[t] = f * dx
+        fy[t] = f * dy
+        fz[t] = f * dz
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _add_forces(sums, forces, first, count, shift, negate):
+    """sums[first + t] += forces[shift + t] (-= when negate) for t < count, in each of the three
+    rows: a loop of its own, which compiles to SIMD."""
+    for k in range(3):
+        total, part = sums[k], forces[k]
+        if negate:
+            for t in range(count):
+                total[first + t] -= part[shift + t]
+        else:
+            for t in range(count):
+                total[first + t] += part[shift + t]
 
 
 @njit(cache=True, error_model="numpy", fastmath=FUSED_MULTIPLY_ADD)
@@ -256,52 +267,69 @@ def _stencil_chunk(
     rest,
     stiffness,
     damping,
-    acc,
+    scratch,
     start,
     end,
     q_out,
     qd_out,
 ):
     """Forces and semi-implicit Euler for particles start:end (one chunk): the grid layout of
-    `spring_accelerations` followed by `integrate_and_predict`, with the same arithmetic."""
+    `spring_accelerations` followed by `integrate_and_predict` (the same forces, summed in
+    another order).
+
+    Each direction's springs are evaluated once, from their lower end i (`_direction_forces`),
+    for i from offset below the chunk to its end; particle i then adds the force of its spring to
+    i + offset and subtracts that of the spring from i - offset (the force is odd in the
+    difference vectors, so this is exactly what i would compute for it). The springs into the
+    chunk below are evaluated there too, a few per cent more work, and the chunks share nothing,
+    so a particle's sum does not depend on where the chunks begin or on the thread. Against
+    evaluating every spring from both ends this halves the square roots and divisions, which
+    bound the loop while the data is in cache (measured, the kernel alone, alternated in one
+    process: 1.25x faster at 128 x 128, 1.17x at 256 x 256, 1.1x at 512 x 512 on two threads,
+    where the memory traffic bounds it).
+
+    The Euler step at the end repeats `integrate_and_predict`'s arithmetic on the chunk's sums:
+    written as a shared per-particle helper that takes the arrays, the loop took 2.5x as long
+    (measured).
+
+    scratch (6, W), W >= STENCIL_CHUNK + the largest offset below V: one direction's forces
+    (rows 0-2) and the chunk's force sums (rows 3-5).
+    """
     n = uint64(q.shape[0])
+    first, last = uint64(start), uint64(end)
     qf = q.reshape(q.size)
     qdf = qd.reshape(qd.size)
+    forces = (scratch[0], scratch[1], scratch[2])
+    sums = (scratch[3], scratch[4], scratch[5])
     zero = q.dtype.type(0.0)
-    for t in range(3 * (end - start)):
-        acc[t] = zero
+    for k in range(3, 6):
+        for t in range(last - first):
+            scratch[k, t] = zero
     for s in range(offsets.shape[0]):
         o = offsets[s]
-        if o < n:
-            # forward: i + o < n; backward: i >= o
-            _gather_direction(
-                qf,
-                qdf,
-                rest[s],
-                stiffness[s],
-                damping[s],
-                acc,
-                start,
-                start,
-                min(uint64(end), n - o),
-                True,
-                o,
-            )
-            _gather_direction(
-                qf, qdf, rest[s], stiffness[s], damping[s], acc, start, max(uint64(start), o), end, False, o
-            )
+        if o >= n:
+            continue
+        low = first - min(first, o)  # the lowest lower end of a spring into the chunk
+        top = max(min(last, n - o), low)  # lower ends up to the chunk's end, with i + o < n
+        _direction_forces(qf, qdf, rest[s], stiffness[s], damping[s], forces, low, top - low, o)
+        if top > first:  # each particle's own spring to i + o
+            _add_forces(sums, forces, uint64(0), top - first, first - low, False)
+        below = max(first, o)  # the spring from i - o, for i >= o
+        if last > below:
+            _add_forces(sums, forces, below - first, last - below, below - o - low, True)
     real = q.dtype.type
     dt_r = real(dt)
     keep = real(1.0 - math.exp(-drag * dt))
     g0, g1, g2 = gravity[0, 0], gravity[0, 1], gravity[0, 2]
+    sx, sy, sz = sums
     for i in range(start, end):
-        c = 3 * (i - start)
-        v0, v1, v2 = qd[i, 0], qd[i, 1], qd[i, 2]
+        c = i - start
         w = inv_mass[i]
+        v0, v1, v2 = qd[i, 0], qd[i, 1], qd[i, 2]
         if w != 0.0:  # pinned particles are kinematic: they keep their velocity (clothsim.pins)
-            v0 += dt_r * (acc[c] * w + g0)
-            v1 += dt_r * (acc[c + 1] * w + g1)
-            v2 += dt_r * (acc[c + 2] * w + g2)
+            v0 += dt_r * (sx[c] * w + g0)
+            v1 += dt_r * (sy[c] * w + g1)
+            v2 += dt_r * (sz[c] * w + g2)
             if drag > 0.0:
                 v0, v1, v2 = drag_normal_velocity(v0, v1, v2, normals, i, keep)
         qd_out[i, 0], qd_out[i, 1], qd_out[i, 2] = v0, v1, v2
@@ -315,10 +343,10 @@ def stencil_forces_and_predict(
     q, qd, inv_mass, gravity, normals, drag, dt, offsets, rest, stiffness, damping, scratch, q_out, qd_out
 ):
     """Spring forces, gravity, drag and the semi-implicit Euler prediction of a grid cloth into
-    (q_out, qd_out), fused chunk by chunk (the chunks in parallel); scratch
-    (chunks, 3 * STENCIL_CHUNK) holds the force sums. normals (V, 3) are read only when
-    drag > 0 [1/s]. A chunk's arithmetic does not depend on the thread that runs it, so the
-    result does not depend on the number of threads."""
+    (q_out, qd_out), fused chunk by chunk (the chunks in parallel, `_stencil_chunk`); scratch
+    (chunks, 6, STENCIL_CHUNK + the largest offset) holds each chunk's forces and force sums.
+    normals (V, 3) are read only when drag > 0 [1/s]. A chunk's arithmetic does not depend on
+    the thread that runs it, so the result does not depend on the number of threads."""
     n = q.shape[0]
     for chunk in prange(scratch.shape[0]):
         _stencil_chunk(
@@ -496,7 +524,8 @@ class MassSpringSolver(Solver):
             self.layout = "stencil"
             self._stencil = stencil
             chunks = (n + STENCIL_CHUNK - 1) // STENCIL_CHUNK
-            self._scratch = np.zeros((chunks, 3 * STENCIL_CHUNK), dtype)
+            width = STENCIL_CHUNK + max((int(o) for o in stencil[0] if o < n), default=0)
+            self._scratch = np.zeros((chunks, 6, width), dtype)
             empty = np.zeros(0, dtype)
             self._adjacency = (np.zeros(1, np.int64), np.zeros(0, np.uint32), empty, empty, empty)
             self._accel = np.zeros((0, 3), dtype)
@@ -504,7 +533,7 @@ class MassSpringSolver(Solver):
             self.layout = "adjacency"
             empty = np.zeros((len(GRID_DIRECTIONS), 0), dtype)
             self._stencil = (np.zeros(0, np.uint64), empty, empty, empty)
-            self._scratch = np.zeros((0, 3 * STENCIL_CHUNK), dtype)
+            self._scratch = np.zeros((0, 6, STENCIL_CHUNK), dtype)
             self._adjacency = spring_adjacency(n, springs)
             self._accel = np.zeros((n, 3), dtype)
         self._drag = float(model.drag)
