@@ -186,16 +186,20 @@ def _tolerances(precision, model, q, qd, dt):
 @pytest.mark.parametrize("layout", ["stencil", "adjacency"])
 @pytest.mark.parametrize(
     "shape",
-    [(7, 5), (190, 110)],
-    ids=["7x5-serial", "190x110-parallel"],
+    [(7, 5), (190, 110), (300, 28)],
+    ids=["7x5-serial", "190x110-parallel", "300x28-short-last-chunk"],
 )
 def test_fast_mass_spring_step_equals_the_numpy_step(precision, layout, shape):
     """Non-square grids, so that a swapped nx and nz would show; 190 x 110 = 20900 particles is
-    more than STENCIL_PARALLEL_CHUNKS chunks, with chunk boundaries in the middle of rows."""
+    more than STENCIL_PARALLEL_CHUNKS chunks, with chunk boundaries in the middle of rows; in
+    300 x 28 = 8400 particles the last chunk is shorter than the springs two rows long, so all of
+    its springs from below start in the chunk before it."""
     scene = reference_scene(*shape, precision=precision)
     sim = clothsim.Simulation(scene)
     if shape == (190, 110):
         assert sim.model.particle_count > STENCIL_PARALLEL_CHUNKS * STENCIL_CHUNK
+    if shape == (300, 28):
+        assert 0 < sim.model.particle_count - STENCIL_CHUNK < 2 * shape[0]
     sim.solver = MassSpringSolver(sim.model, layout=layout)
     assert sim.solver.layout == layout
     q, qd = _jittered(sim, np.random.default_rng(11))
