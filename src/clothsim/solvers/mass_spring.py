@@ -70,9 +70,9 @@ less: at 512 x 512, two threads, 8192 took 0.88x the time of 4096 and 16384 abou
 
 STENCIL_PARALLEL_CHUNKS = 2
 """Fewest stencil chunks for which the grid solver tries parallel substeps at all
-(`clothsim.solvers.launch.LaunchChooser`): a cloth of one chunk (up to 64 x 64) takes some tens
-of microseconds per substep on one core, and a parallel launch (on a loaded machine, the wait for
-the second thread) costs as much as it saves."""
+(`clothsim.solvers.launch.LaunchChooser`): a cloth of one chunk (up to 90 x 90) has no work to
+split between threads, and its substep, some tens of microseconds on one core, would only pay for
+the launch (on a loaded machine, the wait for the second thread)."""
 
 GRID_DIRECTIONS = ((1, 0), (0, 1), (1, 1), (-1, 1), (2, 0), (0, 2))
 """Spring directions (di, dj) of a grid cloth (`clothsim.cloth.grid_cloth`): stretch along x and
