@@ -280,9 +280,10 @@ def _stencil_chunk(
     Each direction's springs are evaluated once, from their lower end i (`_direction_forces`),
     for i from offset below the chunk to its end; particle i then adds the force of its spring to
     i + offset and subtracts that of the spring from i - offset (the force is odd in the
-    difference vectors, so this is exactly what i would compute for it). The springs into the
-    chunk below are evaluated there too, a few per cent more work, and the chunks share nothing,
-    so a particle's sum does not depend on where the chunks begin or on the thread. Against
+    difference vectors, so this is exactly what i would compute for it). A spring whose lower
+    end lies in the chunk below is evaluated in both chunks, a few per cent more work, so the
+    chunks share nothing and a particle's sum depends neither on where the chunks begin nor on
+    the thread. Against
     evaluating every spring from both ends this halves the square roots and divisions, which
     bound the loop while the data is in cache (measured, the kernel alone, alternated in one
     process: 1.25x faster at 128 x 128, 1.17x at 256 x 256, 1.1x at 512 x 512 on two threads,
