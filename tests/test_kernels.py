@@ -8,6 +8,8 @@
   running them in parallel gives the same result as running them one after the other), and
   Coulomb friction on the sphere. The kernels run once in float64 (they must agree to rounding of
   order 1e-16 relative) and once in float32 (they must agree to float32 rounding).
+- The XPBD grid stencil against the block layout on grids large enough for its parallel rows,
+  and the grid's structural colours (no two springs of a colour share a particle).
 - The parallel kernels give bitwise the same result on one thread and on several.
 """
 
@@ -21,10 +23,18 @@ import pytest
 from conftest import hand_topology, small_scene
 
 import clothsim
+from clothsim.cloth import grid_cloth
 from clothsim.constraints import dihedral_angle, dihedral_angle_and_gradient
 from clothsim.materials import Material
-from clothsim.model import BEND_FLAT_ANGLE, build_model
+from clothsim.model import BEND_FLAT_ANGLE, build_model, grid_directions
 from clothsim.scene import SolverName, SphereSpec
+from clothsim.solvers.xpbd import (
+    STENCIL_PARALLEL_MIN,
+    STENCIL_TASK_ROWS,
+    XPBDSolver,
+    solve_distance_constraints,
+    solve_distance_stencil,
+)
 
 RADIUS = 0.3
 FRICTION = 0.5
@@ -422,3 +432,130 @@ def test_result_does_not_depend_on_the_thread_count(solver):
     finally:
         numba.set_num_threads(threads)
     assert results[0] == results[1]
+
+
+# --------------------------------------------------------------------------------------------
+# The XPBD grid stencil
+
+
+def _jittered_grid(shape, precision):
+    """A grid cloth of shape (nx, nz), 1 cm apart, two corners and one whole short edge pinned
+    (so some springs join two pinned particles), its positions jittered by 3 mm (30 % of the
+    spacing: every spring is off its rest length) and the substep's start 1 mm away."""
+    nx, nz = shape
+    topology = grid_cloth(((nx - 1) * 0.01, (nz - 1) * 0.01), shape, (0.0, 0.5, 0.0))
+    pinned = np.concatenate([[nx * (nz - 1), nx * nz - 1], np.arange(nx)])
+    model = build_model(topology, Material(), pinned=pinned, dtype=np.dtype(precision))
+    rng = np.random.default_rng(11)
+    q = (model.particle_rest_q + rng.normal(scale=3e-3, size=model.particle_rest_q.shape)).astype(model.dtype)
+    q_prev = (q + rng.normal(scale=1e-3, size=q.shape)).astype(model.dtype)
+    return model, q, q_prev
+
+
+def _stencil_sweeps(model, q, q_prev, iterations, dt):
+    """The positions and the multipliers (4, V) after `solve_distance_stencil`."""
+    solver = XPBDSolver(model, layout="stencil")
+    nx, rows, rest, stiffness, lam, work = solver._stencil
+    x = q.copy()
+    solve_distance_stencil(
+        x,
+        q_prev,
+        model.particle_inv_mass,
+        rows,
+        rest,
+        stiffness,
+        lam,
+        work,
+        nx,
+        iterations,
+        model.damping_time,
+        dt,
+    )
+    return x, lam
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+@pytest.mark.parametrize("shape", [(260, 140), (61, 37), (2, 5)])
+def test_xpbd_grid_stencil_equals_the_block_layout(precision, shape):
+    """Three Gauss-Seidel sweeps of the grid stencil against the model's blocks, the layout that
+    the reference above checks: both sweep the same springs in the same colour order, with the
+    same arithmetic per spring, so they agree to rounding (`_tolerances`). 260 x 140: an even nx
+    (runs along x over several rows), colours of more than STENCIL_PARALLEL_MIN springs (rows in
+    parallel tasks, the last one short); 61 x 37: an odd nx, one row per run, colours on one
+    thread; 2 x 5: one spring per row along x."""
+    model, q, q_prev = _jittered_grid(shape, precision)
+    nx, nz = shape
+    if shape == (260, 140):
+        assert (nz // 2) * nx >= STENCIL_PARALLEL_MIN and (nz // 2) % STENCIL_TASK_ROWS != 0
+    dt = 1.0 / 900
+    blocks = q.copy()
+    lam_blocks = np.zeros(model.spring_count, model.dtype)
+    solve_distance_constraints(
+        blocks,
+        q_prev,
+        model.particle_inv_mass,
+        model.spring_indices.astype(np.uint32),
+        model.spring_rest_length,
+        model.spring_stiffness,
+        lam_blocks,
+        model.damping_time,
+        model.spring_block_offsets,
+        model.spring_block_color_offsets,
+        3,
+        dt,
+    )
+    stencil, lam_stencil = _stencil_sweeps(model, q, q_prev, 3, dt)
+    assert np.abs(blocks - q).max() > 1e-4  # the sweeps did move the particles
+    atol, _ = _tolerances(precision, q, dt)
+    np.testing.assert_allclose(stencil, blocks, rtol=0, atol=atol)
+    # Each sweep changes a multiplier by -C / ((1 + gamma) w + alpha~) for C computed from
+    # positions that agree to atol, so C to 2 atol: three sweeps bound the difference.
+    start, slot = grid_directions(model.spring_indices, nx)
+    i, j = model.spring_indices[:, 0], model.spring_indices[:, 1]
+    w = (model.particle_inv_mass[i] + model.particle_inv_mass[j]).astype(np.float64)
+    k = model.spring_stiffness.astype(np.float64)
+    bound = 3 * 2 * atol / ((1 + model.damping_time / dt) * w + 1 / (k * dt * dt))
+    live = w > 0
+    assert np.all(np.abs(lam_stencil[slot, start] - lam_blocks)[live] <= bound[live])
+    pinned = model.particle_inv_mass == 0
+    np.testing.assert_array_equal(stencil[pinned], q[pinned])
+
+
+@pytest.mark.parametrize("shape", [(64, 64), (61, 37), (2, 5), (3, 2)])
+def test_grid_colours_share_no_particle(shape):
+    """The grid's structural spring colours are valid Gauss-Seidel colours: within one, every
+    particle belongs to one spring at most; and there are eight of them (four directions times two
+    parities) at most."""
+    topology = grid_cloth((1.0, 1.0), shape, (0.0, 0.0, 0.0))
+    model = build_model(topology, Material())
+    blocks, colors = model.spring_block_offsets, model.spring_block_color_offsets
+    assert len(colors) - 1 <= 8
+    for c in range(len(colors) - 1):
+        springs = model.spring_indices[blocks[colors[c]] : blocks[colors[c + 1]]]
+        assert len(np.unique(springs)) == springs.size
+
+
+def test_xpbd_grid_stencil_gives_the_same_bits_on_one_thread_and_several():
+    """The rows of a colour share no particle and each runs in a fixed order, so the parallel
+    tasks give bitwise what one thread gives."""
+    model, q, q_prev = _jittered_grid((260, 140), "float32")
+    threads = numba.get_num_threads()
+    results = []
+    try:
+        for n in (1, max(2, threads)):
+            numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
+            x, lam = _stencil_sweeps(model, q, q_prev, 2, 1.0 / 900)
+            results.append(x.tobytes() + lam.tobytes())
+    finally:
+        numba.set_num_threads(threads)
+    assert results[0] == results[1]
+
+
+def test_xpbd_uses_the_stencil_for_a_grid_and_blocks_for_a_mesh():
+    grid = build_model(grid_cloth((1.0, 1.0), (8, 6), (0.0, 0.0, 0.0)), Material())
+    assert XPBDSolver(grid).layout == "stencil" and XPBDSolver(grid, layout="blocks").layout == "blocks"
+    q = np.array([[0, 0, 0], [1, 0, 0], [1, 0, 1], [0, 0, 1], [0.5, 0, 0.5]], float)
+    mesh = build_model(hand_topology(q, [[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]]), Material())
+    assert XPBDSolver(mesh).layout == "blocks"
+    with pytest.raises(ValueError, match="grid"):
+        XPBDSolver(mesh, layout="stencil")

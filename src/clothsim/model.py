@@ -35,11 +35,16 @@ threads: elements are grouped into blocks, and the blocks into colours such that
 one colour share a particle; a colour's blocks run in parallel, each block serially in its stored
 order, and the colours one after the other.
 
-- Springs (`color_blocks`): one colour per greedy element colour, cut into blocks of
+- Springs (`color_blocks`): one colour per element colour, cut into blocks of
   COLOR_BLOCK_SIZE. This is plain colour-by-colour Gauss-Seidel. The order matters beyond speed:
   the position-based solver conserves angular momentum only to first order in the corrections,
   and of the orders we measured (colours, rows of strips, strips sorted by colour, interleaved)
   the colour order gave both the least stretch and the least spurious spin of a symmetric drape.
+  A mesh's springs are coloured greedily in input order. A grid's take the eight colours of its
+  structure (`grid_spring_colors`): the springs along x from even columns, from odd columns, then
+  those along z, and along each diagonal, from even rows and from odd rows; this is the order the
+  greedy colouring gives inside the grid, and every colour is a set of whole rows, which the
+  XPBD grid stencil (`clothsim.solvers.xpbd`) sweeps with unit strides.
 - Dihedral bending elements (`block_elements`): the particles are cut into strips along the
   cloth's longest side; the elements inside one strip form its block and the elements across
   two strips an interface block; the strips' blocks take one colour and the interfaces another.
@@ -69,6 +74,10 @@ __all__ = [
     "BLOCK_STRIP_ROWS",
     "BLOCK_COLORS_MAX",
     "COLOR_BLOCK_SIZE",
+    "GRID_DIRECTIONS",
+    "grid_directions",
+    "grid_rows",
+    "grid_spring_colors",
 ]
 
 BEND_FLAT_ANGLE = 1e-3
@@ -90,6 +99,10 @@ COLOR_BLOCK_SIZE = 512
 
 BLOCK_COLORS_MAX = 64
 """Upper bound on block colours (a mesh whose vertex strips interleave badly needs more than two)."""
+
+GRID_DIRECTIONS = ((1, 0), (0, 1), (1, 1), (-1, 1), (2, 0), (0, 2))
+"""Spring directions (di, dj) of a grid cloth (`clothsim.cloth.grid_cloth`): stretch along x and
+z, the two shear diagonals, bend along x and z. Vertex (i, j) has index j * nx + i."""
 
 
 @dataclass
@@ -197,13 +210,17 @@ def _greedy_colors(elements: np.ndarray, particle_count: int) -> np.ndarray:
     return colors
 
 
-def color_blocks(elements: np.ndarray, particle_count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def color_blocks(
+    elements: np.ndarray, particle_count: int, colors: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Colour layout of elements (E, k), in the format of `block_elements`: the elements are
-    coloured greedily in input order (no two elements of one colour share a particle) and each
-    colour is cut into blocks of COLOR_BLOCK_SIZE elements, which run in parallel."""
+    coloured greedily in input order unless colors (E,) gives their colours (no two elements of
+    one colour may share a particle), and each colour is cut into blocks of COLOR_BLOCK_SIZE
+    elements, which run in parallel."""
     if len(elements) == 0:
         return np.zeros(0, np.int64), np.zeros(1, np.int64), np.zeros(1, np.int64)
-    colors = _greedy_colors(np.ascontiguousarray(elements, dtype=np.int64), particle_count)
+    if colors is None:
+        colors = _greedy_colors(np.ascontiguousarray(elements, dtype=np.int64), particle_count)
     order = np.argsort(colors, kind="stable")
     counts = np.bincount(colors)
     block_offsets, color_offsets = [0], [0]
@@ -214,6 +231,62 @@ def color_blocks(elements: np.ndarray, particle_count: int) -> tuple[np.ndarray,
         )
         color_offsets.append(len(block_offsets) - 1)
     return order, np.asarray(block_offsets, np.int64), np.asarray(color_offsets, np.int64)
+
+
+def grid_directions(indices: np.ndarray, nx: int) -> tuple[np.ndarray, np.ndarray]:
+    """For springs (S, 2) of a grid with nx vertices along x: (start, slot), each (S,) int64. The
+    spring leaves vertex start in the direction GRID_DIRECTIONS[slot] (the end from which it
+    points to +z, or to +x along a row); slot is -1 for a spring of no grid direction."""
+    indices = np.asarray(indices, np.int64).reshape(-1, 2)
+    i, j = indices % nx, indices // nx
+    di, dj = i[:, 1] - i[:, 0], j[:, 1] - j[:, 0]
+    flip = (dj < 0) | ((dj == 0) & (di < 0))
+    start = np.where(flip, indices[:, 1], indices[:, 0])
+    di, dj = np.where(flip, -di, di), np.where(flip, -dj, dj)
+    slot = np.full(len(indices), -1, np.int64)
+    for s, (a, b) in enumerate(GRID_DIRECTIONS):
+        slot[(di == a) & (dj == b)] = s
+    return start, slot
+
+
+def grid_spring_colors(indices: np.ndarray, grid_shape: tuple[int, int]) -> np.ndarray | None:
+    """Colours (S,) of a grid's stretch and shear springs (S, 2): 2 s + p for the direction
+    GRID_DIRECTIONS[s] (s < 4), with p the parity of the start's column along x and of its row
+    otherwise (`grid_directions`). None when a spring is not a grid neighbour pair of those four
+    directions."""
+    nx = grid_shape[0]
+    start, slot = grid_directions(indices, nx)
+    if len(slot) and not ((slot >= 0) & (slot < 4)).all():
+        return None
+    parity = np.where(slot == 0, start % nx, start // nx) % 2
+    return 2 * slot + parity
+
+
+def grid_rows(
+    grid_shape: tuple[int, int], indices: np.ndarray, values: list[np.ndarray], directions: int, dtype
+) -> tuple[np.ndarray, ...] | None:
+    """Per-spring values in the grid-stencil layout, or None when the springs are not a grid's.
+
+    indices (S, 2): springs of the grid; values: arrays (S,) of per-spring parameters; the
+    springs must take the first `directions` of GRID_DIRECTIONS. Returns (offsets (directions,)
+    uint64, then one (directions, V) array of dtype per entry of values): the spring of direction s
+    from vertex p goes to p + offsets[s], with its values at [s, p]; zero where p has no spring
+    that way (borders). None when a spring is of no such direction, or two springs share a
+    direction and vertex.
+    """
+    nx, nz = grid_shape
+    n = nx * nz
+    start, slot = grid_directions(indices, nx)
+    if ((slot < 0) | (slot >= directions)).any():
+        return None
+    key = slot * n + start
+    if len(np.unique(key)) != len(key):
+        return None
+    out = [np.zeros((directions, n), dtype) for _ in values]
+    for array, value in zip(out, values, strict=True):
+        array.reshape(-1)[key] = value
+    offsets = np.asarray([a + b * nx for a, b in GRID_DIRECTIONS[:directions]], np.uint64)
+    return (offsets, *out)
 
 
 def particle_strips(rest_q: np.ndarray) -> np.ndarray:
@@ -327,7 +400,8 @@ def build_model(
     stretch_modulus = e if topology.shear_in_stretch else e - g
     springs = np.concatenate([topology.stretch_indices, topology.shear_indices])
     k = np.concatenate([topology.stretch_weight * stretch_modulus, topology.shear_weight * g])
-    order, spring_blocks, spring_block_colors = color_blocks(springs, n)
+    grid_colors = None if topology.grid_shape is None else grid_spring_colors(springs, topology.grid_shape)
+    order, spring_blocks, spring_block_colors = color_blocks(springs, n, grid_colors)
     springs, k = springs[order], k[order]
     rest = np.linalg.norm(q[springs[:, 1]] - q[springs[:, 0]], axis=1)
 

@@ -38,6 +38,7 @@ from numba import njit, prange, uint64
 
 from clothsim.constraints import EPSILON_LENGTH, spring_force
 from clothsim.contact import detect_contacts
+from clothsim.model import GRID_DIRECTIONS, grid_rows
 from clothsim.solvers.base import Solver
 from clothsim.solvers.common import (
     FUSED_MULTIPLY_ADD,
@@ -73,10 +74,6 @@ STENCIL_PARALLEL_CHUNKS = 2
 (`clothsim.solvers.launch.LaunchChooser`): a cloth of one chunk (up to 90 x 90) has no work to
 split between threads, and its substep, some tens of microseconds on one core, would only pay for
 the launch (on a loaded machine, the wait for the second thread)."""
-
-GRID_DIRECTIONS = ((1, 0), (0, 1), (1, 1), (-1, 1), (2, 0), (0, 2))
-"""Spring directions (di, dj) of a grid cloth (`clothsim.cloth.grid_cloth`): stretch along x and
-z, the two shear diagonals, bend along x and z. Vertex (i, j) has index j * nx + i."""
 
 
 @njit(cache=True, error_model="numpy", fastmath=FUSED_MULTIPLY_ADD)
@@ -173,37 +170,22 @@ def grid_stencil(model) -> tuple[np.ndarray, ...] | None:
     spring of direction s = GRID_DIRECTIONS[s] from particle p goes to p + offsets[s], with the
     parameters [s, p]; zero stiffness and damping where p has no spring that way (borders). None
     for a mesh cloth, or when a spring does not join grid neighbours of one of the six directions,
-    or two springs share a direction and particle (then `spring_adjacency` is used).
+    or two springs share a direction and particle (then `spring_adjacency` is used;
+    `clothsim.model.grid_rows`).
     """
     if model.grid_shape is None:
         return None
-    nx, nz = model.grid_shape
-    n = model.particle_count
-    indices = np.concatenate([model.spring_indices, model.bend_spring_indices]).astype(np.int64)
-    params = [
-        np.concatenate([model.spring_rest_length, model.bend_spring_rest_length]),
-        np.concatenate([model.spring_stiffness, model.bend_spring_stiffness]),
-        np.concatenate([model.spring_damping, model.bend_spring_damping]),
-    ]
-    # Each spring from the end it leaves in direction +(di, dj), dj > 0 or (dj = 0, di > 0).
-    i, j = indices % nx, indices // nx
-    di, dj = i[:, 1] - i[:, 0], j[:, 1] - j[:, 0]
-    flip = (dj < 0) | ((dj == 0) & (di < 0))
-    start = np.where(flip, indices[:, 1], indices[:, 0])
-    di, dj = np.where(flip, -di, di), np.where(flip, -dj, dj)
-    slot = np.full(len(indices), -1)
-    for s, (a, b) in enumerate(GRID_DIRECTIONS):
-        slot[(di == a) & (dj == b)] = s
-    if (slot < 0).any():
-        return None
-    key = slot * n + start
-    if len(np.unique(key)) != len(key):
-        return None
-    out = [np.zeros((len(GRID_DIRECTIONS), n), model.dtype) for _ in params]
-    for array, values in zip(out, params, strict=True):
-        array.reshape(-1)[key] = values
-    offsets = np.asarray([a + b * nx for a, b in GRID_DIRECTIONS], np.uint64)
-    return (offsets, *out)
+    return grid_rows(
+        model.grid_shape,
+        np.concatenate([model.spring_indices, model.bend_spring_indices]),
+        [
+            np.concatenate([model.spring_rest_length, model.bend_spring_rest_length]),
+            np.concatenate([model.spring_stiffness, model.bend_spring_stiffness]),
+            np.concatenate([model.spring_damping, model.bend_spring_damping]),
+        ],
+        len(GRID_DIRECTIONS),
+        model.dtype,
+    )
 
 
 @njit(cache=True, error_model="numpy", fastmath=FUSED_MULTIPLY_ADD, inline="always")

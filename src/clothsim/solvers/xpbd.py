@@ -11,6 +11,14 @@ Constraints are solved Gauss-Seidel in the model's block layout (`clothsim.model
 colour share no particle and run in parallel, each in a fixed order, so the result is
 deterministic and does not depend on the number of threads.
 
+A grid cloth's distance constraints run in a fixed-neighbour stencil instead
+(`solve_distance_stencil`), the same sweeps in the same colour order with the same arithmetic per
+spring: four directions with a row of rest length, stiffness and multiplier each, the positions
+copied into rows (structure of arrays), and every colour a set of whole grid rows, whose springs
+are projected in one loop with unit strides and applied in others, all compiled to SIMD. Measured
+(two sweeps, one thread, in one process): 2.2x faster than the blocks at 64 x 64 (0.29 -> 0.13 ms)
+and 2.3x at 256 x 256.
+
 Why the defaults. For every preset the cloth is far stiffer than one Gauss-Seidel sweep can
 resolve (alpha~ = 1 / (k dt^2) is ~1e-3 of the inverse masses), so the stretch that remains is
 the sweeps' non-convergence, not the material's compliance: after the impact on the sphere the
@@ -41,7 +49,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, prange
+from numba import njit, prange, uint64
 
 from clothsim.constraints import (
     dihedral_angle_and_gradient,
@@ -51,6 +59,7 @@ from clothsim.constraints import (
     xpbd_distance_step,
 )
 from clothsim.contact import detect_contacts
+from clothsim.model import grid_rows
 from clothsim.solvers.base import Solver
 from clothsim.solvers.common import (
     FUSED_MULTIPLY_ADD,
@@ -67,6 +76,10 @@ __all__ = [
     "BLOCK_LANES",
     "PARALLEL_MIN_DISTANCE",
     "PARALLEL_MIN_BENDING",
+    "STENCIL_DIRECTIONS",
+    "STENCIL_PARALLEL_MIN",
+    "STENCIL_TASK_ROWS",
+    "distance_stencil",
 ]
 
 XPBD_SUBSTEP_RATE = 900.0
@@ -88,6 +101,18 @@ constraint) would not pay for a parallel launch (~10 us on two threads, more on 
 PARALLEL_MIN_BENDING = 2048
 """The same for bending constraints (~7 ns each for a flat hinge's quadratic constraint, ~40 ns
 for a dihedral one)."""
+
+
+STENCIL_DIRECTIONS = 4
+"""The grid stencil's spring directions: the first four of `clothsim.model.GRID_DIRECTIONS`
+(stretch along x and z, the two shear diagonals)."""
+
+STENCIL_PARALLEL_MIN = 16384
+"""A colour of the grid stencil with fewer springs runs on the calling thread (~1-2 ns per
+spring: a parallel launch, ~10 us, pays only for colours larger than this)."""
+
+STENCIL_TASK_ROWS = 8
+"""Rows of one stencil colour per parallel work item."""
 
 
 @njit(cache=True, error_model="numpy", fastmath=FUSED_MULTIPLY_ADD)
@@ -123,6 +148,7 @@ def distance_blocks(
             lam = zero if first else lambdas[s]
             ok, dl, f, d = xpbd_distance_step(xi, xj, vi, vj, wi + wj, rest[s], inv_dt2 / k, gamma, lam)
             if not ok:
+                lambdas[s] = lam
                 continue
             lambdas[s] = lam + dl
             q[i, 0] -= wi * f * d[0]
@@ -195,6 +221,248 @@ def solve_distance_constraints(
                     b0,
                     min(last, b0 + BLOCK_LANES),
                 )
+
+
+def distance_stencil(model) -> tuple[np.ndarray, ...] | None:
+    """The model's stretch and shear springs in the grid-stencil layout
+    (`clothsim.model.grid_rows`), or None when they are not a grid's: (offsets (4,) uint64,
+    rest length [m], stiffness [N/m], each (4, V) in the model's dtype, zero stiffness where a
+    particle has no spring that way). The model's colours (`clothsim.model.grid_spring_colors`)
+    are the stencil's, so both layouts sweep the springs in the same order."""
+    if model.grid_shape is None:
+        return None
+    return grid_rows(
+        model.grid_shape,
+        model.spring_indices,
+        [model.spring_rest_length, model.spring_stiffness],
+        STENCIL_DIRECTIONS,
+        model.dtype,
+    )
+
+
+@njit(cache=True, error_model="numpy", fastmath=FUSED_MULTIPLY_ADD, inline="always")
+def _stencil_projections(
+    x, y, z, px, py, pz, w, rest, stiffness, lam, wf, wx, wy, wz, a0, count, o, parity, gamma, inv_dt2, first
+):
+    """`xpbd_distance_step` for the springs from particles a = a0 + t, t < count, to a + o,
+    computed from the positions before any of them moves: f and d (x, y, z) into wf, wx, wy, wz
+    at t, and the multipliers into lam. Only the springs with t of the given parity take part (parity 2:
+    all of them); f is zero for the others and for a spring that is absent (zero stiffness),
+    joins two pinned particles or has coincident ends. Reads unit strides and writes nothing it
+    reads but lam[a], so the loop compiles to SIMD (measured: only while every array it writes is
+    an argument of the compiled function that holds the loop, not a view made inside it)."""
+    zero = x.dtype.type(0.0)
+    one, two = uint64(1), uint64(2)
+    for t in range(count):
+        a = a0 + t
+        b = a + o
+        xi = (x[a], y[a], z[a])
+        xj = (x[b], y[b], z[b])
+        vi = sub3(xi, (px[a], py[a], pz[a]))
+        vj = sub3(xj, (px[b], py[b], pz[b]))
+        w_sum = w[a] + w[b]
+        k = stiffness[a]
+        lam0 = zero if first else lam[a]
+        ok, dl, f, d = xpbd_distance_step(xi, xj, vi, vj, w_sum, rest[a], inv_dt2 / k, gamma, lam0)
+        mine = (parity == two) | ((t & one) == parity)
+        on = mine & ok & (w_sum != zero) & (k > zero)
+        wf[t] = f if on else zero
+        wx[t], wy[t], wz[t] = d[0], d[1], d[2]
+        lam[a] = lam0 + (dl if on else zero) if mine else lam[a]
+
+
+@njit(cache=True, error_model="numpy", fastmath=FUSED_MULTIPLY_ADD)
+def _stencil_color(
+    x,
+    y,
+    z,
+    px,
+    py,
+    pz,
+    w,
+    rest,
+    stiffness,
+    lam,
+    wf,
+    wx,
+    wy,
+    wz,
+    direction,
+    parity,
+    r0,
+    r1,
+    nx,
+    gamma,
+    inv_dt2,
+    first,
+):
+    """Rows r0:r1 of one colour of the grid stencil (`solve_distance_stencil`), a run of
+    particles at a time: the projections (`_stencil_projections`), then the corrections
+    x_i -= w_i f d and x_j += w_j f d, each component and end in a loop of its own (SIMD). The
+    springs of a colour share no particle, so this is exactly their Gauss-Seidel sweep.
+
+    A run is a whole grid row, its springs from (i, j) for every i (the missing ones at the
+    borders have zero stiffness; rows (V + 1) leaves room for the one past the last particle).
+    Along x (direction 0) a row's springs alternate between the two colours: the run takes the
+    springs of every i and applies those of the colour's parity (twice the arithmetic, but unit
+    strides), and for an even nx it spans all the rows r0:r1 at once. A run's last spring
+    (i = nx - 1) reaches no particle in direction 0 and 2: its upper end, which may be another
+    task's, is left alone.
+    """
+    one = uint64(1)
+    width = uint64(nx)
+    if direction == 0:
+        span = STENCIL_TASK_ROWS if nx % 2 == 0 else 1  # rows per run
+        o = one
+        which = uint64(parity)
+    else:
+        span = 1
+        o = width if direction == 1 else (width + one if direction == 2 else width - one)
+        which = uint64(2)
+    for r in range(r0, r1, span):
+        j = r if direction == 0 else parity + 2 * r
+        a0 = uint64(j) * width
+        count = uint64(min(span, r1 - r)) * width
+        upper = count - one if direction % 2 == 0 else count
+        _stencil_projections(
+            x,
+            y,
+            z,
+            px,
+            py,
+            pz,
+            w,
+            rest,
+            stiffness,
+            lam,
+            wf,
+            wx,
+            wy,
+            wz,
+            a0,
+            count,
+            o,
+            which,
+            gamma,
+            inv_dt2,
+            first,
+        )
+        for row, e in ((x, wx), (y, wy), (z, wz)):
+            for t in range(count):
+                row[a0 + t] -= w[a0 + t] * wf[t] * e[t]
+            for t in range(upper):
+                row[a0 + o + t] += w[a0 + o + t] * wf[t] * e[t]
+
+
+@njit(cache=True)
+def _state_to_rows(q, q_prev, inv_mass, rows, start, end):
+    """rows[0:3] = q, rows[3:6] = q_prev (structure of arrays), rows[6] = inv_mass, for the
+    particles start:end."""
+    for i in range(start, end):
+        rows[0, i], rows[1, i], rows[2, i] = q[i, 0], q[i, 1], q[i, 2]
+        rows[3, i], rows[4, i], rows[5, i] = q_prev[i, 0], q_prev[i, 1], q_prev[i, 2]
+        rows[6, i] = inv_mass[i]
+
+
+@njit(cache=True)
+def _rows_to_state(rows, q, start, end):
+    """q = rows[0:3] for the particles start:end."""
+    for i in range(start, end):
+        q[i, 0], q[i, 1], q[i, 2] = rows[0, i], rows[1, i], rows[2, i]
+
+
+@njit(cache=True, parallel=True)
+def solve_distance_stencil(
+    q, q_prev, inv_mass, rows, rest, stiffness, lambdas, work, nx, iterations, damping_time, dt
+):
+    """`solve_distance_constraints` for a grid cloth with nx particles along x, in the stencil
+    layout (`distance_stencil`: rest, stiffness and the multipliers lambdas are (4, V)).
+
+    The springs are swept in the model's colour order (`clothsim.model.grid_spring_colors`):
+    direction s from even, then odd columns (s = 0) or rows; every colour is a set of whole rows,
+    which run in groups of STENCIL_TASK_ROWS in parallel when the colour has STENCIL_PARALLEL_MIN
+    springs or more. rows (7, V + 1): scratch for the positions as structure of arrays
+    (`_state_to_rows`, copied in chunks of STENCIL_PARALLEL_MIN particles); work
+    (tasks, 4, STENCIL_TASK_ROWS nx): each task's projections.
+    """
+    real = q.dtype.type
+    gamma = real(damping_time / dt)
+    inv_dt2 = real(1.0 / (dt * dt))
+    n = q.shape[0]
+    nz = n // nx
+    chunks = (n + STENCIL_PARALLEL_MIN - 1) // STENCIL_PARALLEL_MIN
+    if chunks == 1:
+        _state_to_rows(q, q_prev, inv_mass, rows, 0, n)
+    else:
+        for chunk in prange(chunks):
+            end = min(n, (chunk + 1) * STENCIL_PARALLEL_MIN)
+            _state_to_rows(q, q_prev, inv_mass, rows, chunk * STENCIL_PARALLEL_MIN, end)
+    x, y, z, px, py, pz, w = rows[0], rows[1], rows[2], rows[3], rows[4], rows[5], rows[6]
+    for sweep in range(iterations):
+        first = sweep == 0
+        for color in range(2 * STENCIL_DIRECTIONS):
+            s, parity = color // 2, color % 2
+            count = nz if s == 0 else (nz - parity) // 2
+            rest_s, stiffness_s, lam_s = rest[s], stiffness[s], lambdas[s]
+            if count * nx < STENCIL_PARALLEL_MIN:
+                wf, wx, wy, wz = work[0, 0], work[0, 1], work[0, 2], work[0, 3]
+                _stencil_color(
+                    x,
+                    y,
+                    z,
+                    px,
+                    py,
+                    pz,
+                    w,
+                    rest_s,
+                    stiffness_s,
+                    lam_s,
+                    wf,
+                    wx,
+                    wy,
+                    wz,
+                    s,
+                    parity,
+                    0,
+                    count,
+                    nx,
+                    gamma,
+                    inv_dt2,
+                    first,
+                )
+                continue
+            for task in prange((count + STENCIL_TASK_ROWS - 1) // STENCIL_TASK_ROWS):
+                r0 = task * STENCIL_TASK_ROWS
+                wf, wx, wy, wz = work[task, 0], work[task, 1], work[task, 2], work[task, 3]
+                _stencil_color(
+                    x,
+                    y,
+                    z,
+                    px,
+                    py,
+                    pz,
+                    w,
+                    rest_s,
+                    stiffness_s,
+                    lam_s,
+                    wf,
+                    wx,
+                    wy,
+                    wz,
+                    s,
+                    parity,
+                    r0,
+                    min(count, r0 + STENCIL_TASK_ROWS),
+                    nx,
+                    gamma,
+                    inv_dt2,
+                    first,
+                )
+    if chunks == 1:
+        _rows_to_state(rows, q, 0, n)
+    else:
+        for chunk in prange(chunks):
+            _rows_to_state(rows, q, chunk * STENCIL_PARALLEL_MIN, min(n, (chunk + 1) * STENCIL_PARALLEL_MIN))
 
 
 @njit(cache=True, error_model="numpy", fastmath=FUSED_MULTIPLY_ADD)
@@ -347,6 +615,12 @@ def xpbd_substep(
     spring_blocks,
     spring_block_colors,
     stretch_iterations,
+    grid_nx,
+    stencil_rows,
+    stencil_rest,
+    stencil_stiffness,
+    stencil_lambda,
+    stencil_work,
     bend_indices,
     bend_weights,
     bend_cos_rest,
@@ -361,7 +635,12 @@ def xpbd_substep(
     self_collision,
     dt,
 ):
-    """One XPBD substep from (q, qd) to (q_out, qd_out)."""
+    """One XPBD substep from (q, qd) to (q_out, qd_out).
+
+    The distance constraints run in the grid stencil when stencil_rows has columns
+    (`distance_stencil`, a grid of grid_nx particles along x), else in the model's blocks; the
+    other layout's arrays are then empty.
+    """
     if drag > 0.0:
         accumulate_vertex_normals(q, tri_indices, normals)
     integrate_and_predict(q, qd, gravity, inv_mass, normals, drag, dt, q_out, qd_out)
@@ -374,20 +653,36 @@ def xpbd_substep(
         contact_collider,
         contact_count,
     )
-    solve_distance_constraints(
-        q_out,
-        q,
-        inv_mass,
-        spring_indices,
-        spring_rest,
-        spring_stiffness,
-        spring_lambda,
-        damping_time,
-        spring_blocks,
-        spring_block_colors,
-        stretch_iterations,
-        dt,
-    )
+    if stencil_rows.shape[1] > 0:
+        solve_distance_stencil(
+            q_out,
+            q,
+            inv_mass,
+            stencil_rows,
+            stencil_rest,
+            stencil_stiffness,
+            stencil_lambda,
+            stencil_work,
+            grid_nx,
+            stretch_iterations,
+            damping_time,
+            dt,
+        )
+    else:
+        solve_distance_constraints(
+            q_out,
+            q,
+            inv_mass,
+            spring_indices,
+            spring_rest,
+            spring_stiffness,
+            spring_lambda,
+            damping_time,
+            spring_blocks,
+            spring_block_colors,
+            stretch_iterations,
+            dt,
+        )
     solve_bending_constraints(
         q_out,
         q,
@@ -422,15 +717,47 @@ class XPBDSolver(Solver):
 
     Attributes:
         stretch_iterations: Gauss-Seidel sweeps over the distance constraints per substep.
+        layout: "stencil" (a grid cloth's distance constraints in `solve_distance_stencil`) or
+            "blocks" (`solve_distance_constraints`).
     """
 
     name = "xpbd"
 
-    def __init__(self, model, *, stretch_iterations: int = XPBD_STRETCH_ITERATIONS):
+    def __init__(self, model, *, stretch_iterations: int = XPBD_STRETCH_ITERATIONS, layout: str = "auto"):
+        """layout: "auto" (the grid stencil for a grid cloth, else blocks), "stencil" or "blocks"
+        (both sweep the same constraints in the same order)."""
         super().__init__(model)
         self.stretch_iterations = stretch_iterations
         self._spring_indices = model.spring_indices.astype(np.uint32)
         self._spring_lambda = np.zeros(model.spring_count, model.dtype)
+        stencil = None if layout == "blocks" else distance_stencil(model)
+        if stencil is None and layout == "stencil":
+            raise ValueError("the grid stencil needs a grid cloth with grid springs")
+        dtype, n = model.dtype, model.particle_count
+        if stencil is not None:
+            self.layout = "stencil"
+            nx, nz = model.grid_shape
+            _, rest, stiffness = stencil
+            tasks = (nz + STENCIL_TASK_ROWS - 1) // STENCIL_TASK_ROWS
+            self._stencil = (
+                nx,
+                np.zeros((7, n + 1), dtype),
+                rest,
+                stiffness,
+                np.zeros((STENCIL_DIRECTIONS, n), dtype),
+                np.zeros((tasks, 4, STENCIL_TASK_ROWS * nx), dtype),
+            )
+        else:
+            self.layout = "blocks"
+            empty = np.zeros((STENCIL_DIRECTIONS, 0), dtype)
+            self._stencil = (
+                0,
+                np.zeros((7, 0), dtype),
+                empty,
+                empty,
+                empty.copy(),
+                np.zeros((1, 4, 0), dtype),
+            )
         self._bend_indices = model.bend_indices.astype(np.uint32)
         self._bend_cos_rest = np.cos(model.bend_rest_angle).astype(model.dtype)
         self._bend_sin_rest = np.sin(model.bend_rest_angle).astype(model.dtype)
@@ -459,6 +786,7 @@ class XPBDSolver(Solver):
             model.spring_block_offsets,
             model.spring_block_color_offsets,
             self.stretch_iterations,
+            *self._stencil,
             self._bend_indices,
             model.bend_weights,
             self._bend_cos_rest,
