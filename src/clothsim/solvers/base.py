@@ -40,6 +40,8 @@ class Solver:
         self.self_collision = SelfCollision(model, enabled=False)
         self._threads = numba.get_num_threads()
         self.launch = LaunchChooser(enabled=self._threads > 1)
+        self._entry_key = None
+        self._entry = None
 
     def use_self_collision(self, self_collision: SelfCollision) -> None:
         """Run `self_collision` (built for this solver's model) inside every substep from now on."""
@@ -67,3 +69,29 @@ class Solver:
     def _substep(self, model, state_in, state_out, contacts, dt: float) -> None:
         """One substep from state_in into state_out, on the current number of Numba threads."""
         raise NotImplementedError
+
+    def _run_compiled(self, kernel, args, tuples) -> None:
+        """kernel(*args) through its compiled entry point for these arguments' types; tuples: the
+        collider and self-collision arrays among them; args[:8]: the state and scratch arrays.
+
+        Numba's dispatcher types every argument on every call, and the collider and
+        self-collision namedtuples have dozens of fields: calling the compiled entry point
+        directly saves ~8 us per substep (measured: 29 -> 21 us for a 32 x 32 mass-spring cloth,
+        a third of its substep). The argument types change only when one of those namedtuples is
+        replaced (buffers grown) or a state array is swapped for one of another type, so the entry
+        point is looked up again only then.
+        """
+        arrays = tuple((a.dtype, a.ndim, a.flags.c_contiguous, a.flags.writeable) for a in args[:8])
+        cached = self._entry_key
+        if (
+            cached is None
+            or cached[0][0] is not tuples[0]
+            or cached[0][1] is not tuples[1]
+            or cached[1] != arrays
+        ):
+            types = tuple(kernel.typeof_pyval(a) for a in args)
+            if types not in kernel.overloads:
+                kernel.compile(types)
+            self._entry = kernel.overloads[types].entry_point
+            self._entry_key = (tuples, arrays)  # holds the tuples: `is` cannot match a new one
+        self._entry(*args)

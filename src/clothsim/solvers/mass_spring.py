@@ -521,8 +521,6 @@ class MassSpringSolver(Solver):
             self._accel = np.zeros((n, 3), dtype)
         self._drag = float(model.drag)
         self._thickness = float(model.thickness)
-        self._entry_key = None
-        self._entry = None
         chunks = self._scratch.shape[0]
         self.launch.enabled = self.launch.enabled and chunks >= STENCIL_PARALLEL_CHUNKS
 
@@ -554,30 +552,4 @@ class MassSpringSolver(Solver):
             self.self_collision.arrays,
             float(dt),
         )
-        self._compiled_substep(args, (contacts.colliders.arrays, self.self_collision.arrays))(*args)
-
-    def _compiled_substep(self, args, tuples):
-        """The compiled `mass_spring_substep` for these arguments' types; tuples: the collider and
-        self-collision arrays among them.
-
-        Numba's dispatcher types every argument on every call, and the collider and
-        self-collision namedtuples have dozens of fields: calling the compiled entry point
-        directly saves ~8 us per substep (measured: 29 -> 21 us for a 32 x 32 cloth, a third of
-        its substep). The argument types change only when one of those namedtuples is replaced
-        (buffers grown) or a state array is swapped for one of another type, so the entry point
-        is looked up again only then.
-        """
-        arrays = tuple((a.dtype, a.ndim, a.flags.c_contiguous, a.flags.writeable) for a in args[:8])
-        cached = self._entry_key
-        if (
-            cached is None
-            or cached[0][0] is not tuples[0]
-            or cached[0][1] is not tuples[1]
-            or cached[1] != arrays
-        ):
-            types = tuple(mass_spring_substep.typeof_pyval(a) for a in args)
-            if types not in mass_spring_substep.overloads:
-                mass_spring_substep.compile(types)
-            self._entry = mass_spring_substep.overloads[types].entry_point
-            self._entry_key = (tuples, arrays)  # holds the tuples: `is` cannot match a new one
-        return self._entry
+        self._run_compiled(mass_spring_substep, args, (contacts.colliders.arrays, self.self_collision.arrays))

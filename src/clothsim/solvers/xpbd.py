@@ -246,11 +246,12 @@ def _stencil_projections(
 ):
     """`xpbd_distance_step` for the springs from particles a = a0 + t, t < count, to a + o,
     computed from the positions before any of them moves: f and d (x, y, z) into wf, wx, wy, wz
-    at t, and the multipliers into lam. Only the springs with t of the given parity take part (parity 2:
-    all of them); f is zero for the others and for a spring that is absent (zero stiffness),
-    joins two pinned particles or has coincident ends. Reads unit strides and writes nothing it
-    reads but lam[a], so the loop compiles to SIMD (measured: only while every array it writes is
-    an argument of the compiled function that holds the loop, not a view made inside it)."""
+    at t, the multipliers into lam. Only the springs with t of the given parity take part
+    (parity 2: all of them); f is zero for the others and for a spring that is absent (zero
+    stiffness), joins two pinned particles or has coincident ends. Reads unit strides and writes
+    nothing it reads but lam[a], so the loop compiles to SIMD (measured: only while every array
+    it writes is an argument of the compiled function that holds the loop, not a view made
+    inside it)."""
     zero = x.dtype.type(0.0)
     one, two = uint64(1), uint64(2)
     for t in range(count):
@@ -766,7 +767,7 @@ class XPBDSolver(Solver):
         return max(1, math.ceil(XPBD_SUBSTEP_RATE * frame_dt - 1e-9))
 
     def _substep(self, model, state_in, state_out, contacts, dt: float) -> None:
-        xpbd_substep(
+        args = (
             state_in.particle_q,
             state_in.particle_qd,
             state_out.particle_q,
@@ -799,5 +800,6 @@ class XPBDSolver(Solver):
             contacts.contact_collider,
             contacts.contact_count,
             self.self_collision.arrays,
-            dt,
+            float(dt),
         )
+        self._run_compiled(xpbd_substep, args, (contacts.colliders.arrays, self.self_collision.arrays))
