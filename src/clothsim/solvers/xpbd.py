@@ -16,7 +16,7 @@ A grid cloth's distance constraints run in a fixed-neighbour stencil instead
 spring: four directions with a row of rest length, stiffness and multiplier each, the positions
 copied into rows (structure of arrays), and every colour a set of whole grid rows, whose springs
 are projected in one loop with unit strides and applied in others, all compiled to SIMD. Measured
-(two sweeps, one thread, in one process): 2.2x faster than the blocks at 64 x 64 (0.29 -> 0.13 ms)
+(two sweeps, one thread, in one process): 2.3x faster than the blocks at 64 x 64 (0.29 -> 0.12 ms)
 and 2.3x at 256 x 256.
 
 Why the defaults. For every preset the cloth is far stiffer than one Gauss-Seidel sweep can
@@ -25,10 +25,13 @@ the sweeps' non-convergence, not the material's compliance: after the impact on 
 cloth's outer part keeps falling while the sweeps propagate the stop inwards a few springs per
 sweep, the stretch peaks (50 % at 600 substeps/s, one sweep) and static friction then holds what
 is left of it on the sphere. Spring strain on the lecture's scene at 64x64 after 2 s, cotton
-(99th percentile, maximum): 20 substeps per frame and one sweep 9.4 %, 13.7 %; 30 and two sweeps
-(the default) 3.4 %, 6.8 %; 40 and two 2.4 %, 6.4 %; silk, denim and leather at the default
-3.8-3.9 %, 7.3-7.5 %. A second sweep costs far less than more substeps (no prediction, bending or
-contact) and does about as much; bending is soft (at 64x64 its alpha~ exceeds
+(99th percentile, maximum): 20 substeps per frame and one sweep 9.6 %, 13.8 %; 30 and two sweeps
+(the default) 3.6 %, 6.5 %; 40 and two 2.5 %, 5.8 %; silk, denim and leather at the default
+3.7-3.9 %, 6.2-7.3 %. A second sweep costs far less than more substeps (no prediction, bending or
+contact) and does about as much, but more sweeps do not replace substeps: without
+self-collision, 30 x 2 gave 3.3 %, 5.7 %, and 20 x 4, 20 x 6, 15 x 6 and 10 x 12 gave 3.7 %,
+7.7 %; 3.1 %, 8.0 %; 4.9 %, 11.6 % and 8.6 %, 23 % (the impact's stretch is set by the substep
+rate). Bending is soft (at 64x64 its alpha~ exceeds
 grad C^T M^-1 grad C ten times for leather and two hundred times for silk: the compliant limit of
 eq. 18) and gets one sweep per substep.
 
