@@ -21,6 +21,10 @@ Sections (all in one run; the table is printed and, with --json, written as JSON
               adjacency lists: (V + 1) x 8 + K x (4 + 3 s), K = 2 x springs, plus 2 x 3 V s for
               the acceleration scratch written and read back),
    s = 4 bytes for float32, and the ratio of the measured time to B / bandwidth.
+3b. layout: each solver's grid stencil against its general layout (the XPBD block layout, the
+   mass-spring adjacency lists) on the lecture's scene without self-collision, the two
+   simulations alternated substep by substep in one process, from the start of the scene: median
+   ms per substep of each and their ratio, at the sizes of section 2.
 4. reference: the classic reference problem (`benchmarks/scenes/reference.toml`: N x N grid,
    0.1 m spacing, 0.1 kg particles, the two corners of the first row pinned, stretch, shear and
    bending springs of 1000 N/m and 10 N s/m, gravity, 16 semi-implicit Euler substeps per 1/60 s
@@ -62,11 +66,12 @@ from numba import njit, prange
 
 import clothsim
 from clothsim.solvers.mass_spring import MassSpringSolver
+from clothsim.solvers.xpbd import XPBDSolver
 
 ROOT = Path(__file__).resolve().parent.parent
 LECTURE = ROOT / "scenes" / "sphere.toml"
 REFERENCE = ROOT / "benchmarks" / "scenes" / "reference.toml"
-SECTIONS = ("bandwidth", "substep", "bound", "reference", "lecture", "startup")
+SECTIONS = ("bandwidth", "substep", "bound", "layout", "reference", "lecture", "startup")
 SOLVERS = ("xpbd", "mass-spring")
 SIZES = (32, 64, 128, 256, 512)
 QUICK_SIZES = (32, 64, 128)
@@ -162,6 +167,36 @@ def time_substeps(scene, substeps: int, budget: float) -> tuple[dict, clothsim.S
         "ms_per_substep_min": 1e3 * min(times),
         "particle_substeps_per_s": particles / median,
     }, sim
+
+
+GENERAL_LAYOUT = {"xpbd": (XPBDSolver, "blocks"), "mass-spring": (MassSpringSolver, "adjacency")}
+"""Each solver's layout for any cloth, which the grid stencil replaces on a grid."""
+
+
+def time_layouts(scene, substeps: int, budget: float) -> dict:
+    """Median cost of single substeps of the scene with the solver's grid stencil and with its
+    general layout, the two simulations alternated substep by substep (after one untimed substep
+    each), so that both see the same load."""
+    sims = {"stencil": clothsim.Simulation(scene), "general": clothsim.Simulation(scene)}
+    kind, layout = GENERAL_LAYOUT[scene.simulation.solver]
+    general = sims["general"]
+    general.solver = kind(general.model, layout=layout)
+    general.solver.use_self_collision(general.self_collision)
+    times: dict[str, list[float]] = {name: [] for name in sims}
+    timed = times["general"]
+    for sim in sims.values():
+        sim.substep()
+    started = time.perf_counter()
+    while len(timed) < substeps and (time.perf_counter() - started < budget or len(timed) < 3):
+        for name, sim in sims.items():
+            t0 = time.perf_counter()
+            sim.substep()
+            times[name].append(time.perf_counter() - t0)
+    out = {"particles": sims["stencil"].model.particle_count, "substeps_timed": len(timed)}
+    for name, ts in times.items():
+        out[f"{name}_ms_per_substep"] = 1e3 * statistics.median(ts)
+    out["speedup"] = out["general_ms_per_substep"] / out["stencil_ms_per_substep"]
+    return out
 
 
 def log_log_slope(particles, ms) -> float:
@@ -372,6 +407,31 @@ def main(argv: list[str] | None = None) -> dict:
                 f"{report['bandwidth']['bound_GBps']:.1f} GB/s; measured {r['ms_per_substep']:.3f} ms = "
                 f"{r['ms_per_substep'] / bound_ms:.2f} x the bound"
             )
+
+    if "layout" in sections:
+        rows = []
+        report["layout"] = []
+        for solver in args.solvers:
+            for n in sizes:
+                r = time_layouts(lecture_at(lecture, solver, n, self_collision=False), substeps, budget)
+                r.update(solver=solver, n=n)
+                report["layout"].append(r)
+                rows.append(
+                    [
+                        solver,
+                        n,
+                        r["substeps_timed"],
+                        f"{r['general_ms_per_substep']:.4f}",
+                        f"{r['stencil_ms_per_substep']:.4f}",
+                        f"{r['speedup']:.2f}",
+                    ]
+                )
+        _print_table(
+            "grid stencil against the general layout, lecture without self-collision (median ms/substep)",
+            ["solver", "n", "timed", "general", "stencil", "speed-up"],
+            rows,
+            [12, 4, 6, 10, 10, 9],
+        )
 
     if "reference" in sections:
         rows = []
