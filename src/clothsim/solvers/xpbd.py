@@ -111,8 +111,11 @@ STENCIL_DIRECTIONS = 4
 (stretch along x and z, the two shear diagonals)."""
 
 STENCIL_PARALLEL_MIN = 16384
-"""A colour of the grid stencil with fewer springs runs on the calling thread (~1-2 ns per
-spring: a parallel launch, ~10 us, pays only for colours larger than this)."""
+"""A colour of the grid stencil with fewer springs (counted as rows times nx) runs on the calling
+thread; so does the copy into rows of a cloth with fewer particles. Measured, two sweeps on two
+threads: at 64 x 64 (colours of 2048-4096) parallel colours took 131-146 us against 121-126 us
+serially; at 128 x 128 (8192-16384) the two were within the noise (300-600 us in runs minutes
+apart); at 256 x 256 parallel ones took 1.2-1.5 ms against 2.1 ms."""
 
 STENCIL_TASK_ROWS = 8
 """Rows of one stencil colour per parallel work item."""
