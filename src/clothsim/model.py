@@ -42,9 +42,11 @@ order, and the colours one after the other.
   the colour order gave both the least stretch and the least spurious spin of a symmetric drape.
   A mesh's springs are coloured greedily in input order. A grid's take the eight colours of its
   structure (`grid_spring_colors`): the springs along x from even columns, from odd columns, then
-  those along z, and along each diagonal, from even rows and from odd rows; this is the order the
-  greedy colouring gives inside the grid, and every colour is a set of whole rows, which the
-  XPBD grid stencil (`clothsim.solvers.xpbd`) sweeps with unit strides.
+  those along z, and along each diagonal, from even rows and from odd rows. The greedy colouring
+  of a grid gave the same eight colours in the same order of directions, but with 13 % of the
+  springs (at 64 x 64: those along the borders and, following them, a quarter of the diagonals)
+  in the other parity of their direction; in the structural colours every colour is a set of
+  whole rows, which the XPBD grid stencil (`clothsim.solvers.xpbd`) sweeps with unit strides.
 - Dihedral bending elements (`block_elements`): the particles are cut into strips along the
   cloth's longest side; the elements inside one strip form its block and the elements across
   two strips an interface block; the strips' blocks take one colour and the interfaces another.
