@@ -439,9 +439,10 @@ def test_result_does_not_depend_on_the_thread_count(solver):
 
 
 def _jittered_grid(shape, precision):
-    """A grid cloth of shape (nx, nz), 1 cm apart, two corners and one whole short edge pinned
-    (so some springs join two pinned particles), its positions jittered by 3 mm (30 % of the
-    spacing: every spring is off its rest length) and the substep's start 1 mm away."""
+    """A grid cloth of shape (nx, nz), 1 cm apart, with the whole first row and the two far
+    corners pinned (so some springs join two pinned particles), its positions jittered by 3 mm
+    (30 % of the spacing: every spring is off its rest length) and the substep's start 1 mm
+    away."""
     nx, nz = shape
     topology = grid_cloth(((nx - 1) * 0.01, (nz - 1) * 0.01), shape, (0.0, 0.5, 0.0))
     pinned = np.concatenate([[nx * (nz - 1), nx * nz - 1], np.arange(nx)])
