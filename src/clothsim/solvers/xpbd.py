@@ -362,6 +362,37 @@ def _stencil_color(
 
 
 @njit(cache=True)
+def _stencil_task(rows, rest, stiffness, lambdas, work, task, s, parity, r0, r1, nx, gamma, inv_dt2, first):
+    """`_stencil_color` for rows r0:r1 of the colour (direction s, parity), with the scratch
+    work[task]. The rows are passed on as separate arrays: the loops that write them vectorise
+    only when each is an argument of the function that holds them (`_stencil_projections`)."""
+    _stencil_color(
+        rows[0],
+        rows[1],
+        rows[2],
+        rows[3],
+        rows[4],
+        rows[5],
+        rows[6],
+        rest[s],
+        stiffness[s],
+        lambdas[s],
+        work[task, 0],
+        work[task, 1],
+        work[task, 2],
+        work[task, 3],
+        s,
+        parity,
+        r0,
+        r1,
+        nx,
+        gamma,
+        inv_dt2,
+        first,
+    )
+
+
+@njit(cache=True)
 def _state_to_rows(q, q_prev, inv_mass, rows, start, end):
     """rows[0:3] = q, rows[3:6] = q_prev (structure of arrays), rows[6] = inv_mass, for the
     particles start:end."""
@@ -404,66 +435,21 @@ def solve_distance_stencil(
         for chunk in prange(chunks):
             end = min(n, (chunk + 1) * STENCIL_PARALLEL_MIN)
             _state_to_rows(q, q_prev, inv_mass, rows, chunk * STENCIL_PARALLEL_MIN, end)
-    x, y, z, px, py, pz, w = rows[0], rows[1], rows[2], rows[3], rows[4], rows[5], rows[6]
     for sweep in range(iterations):
         first = sweep == 0
         for color in range(2 * STENCIL_DIRECTIONS):
             s, parity = color // 2, color % 2
             count = nz if s == 0 else (nz - parity) // 2
-            rest_s, stiffness_s, lam_s = rest[s], stiffness[s], lambdas[s]
             if count * nx < STENCIL_PARALLEL_MIN:
-                wf, wx, wy, wz = work[0, 0], work[0, 1], work[0, 2], work[0, 3]
-                _stencil_color(
-                    x,
-                    y,
-                    z,
-                    px,
-                    py,
-                    pz,
-                    w,
-                    rest_s,
-                    stiffness_s,
-                    lam_s,
-                    wf,
-                    wx,
-                    wy,
-                    wz,
-                    s,
-                    parity,
-                    0,
-                    count,
-                    nx,
-                    gamma,
-                    inv_dt2,
-                    first,
+                _stencil_task(
+                    rows, rest, stiffness, lambdas, work, 0, s, parity, 0, count, nx, gamma, inv_dt2, first
                 )
                 continue
             for task in prange((count + STENCIL_TASK_ROWS - 1) // STENCIL_TASK_ROWS):
                 r0 = task * STENCIL_TASK_ROWS
-                wf, wx, wy, wz = work[task, 0], work[task, 1], work[task, 2], work[task, 3]
-                _stencil_color(
-                    x,
-                    y,
-                    z,
-                    px,
-                    py,
-                    pz,
-                    w,
-                    rest_s,
-                    stiffness_s,
-                    lam_s,
-                    wf,
-                    wx,
-                    wy,
-                    wz,
-                    s,
-                    parity,
-                    r0,
-                    min(count, r0 + STENCIL_TASK_ROWS),
-                    nx,
-                    gamma,
-                    inv_dt2,
-                    first,
+                r1 = min(count, r0 + STENCIL_TASK_ROWS)
+                _stencil_task(
+                    rows, rest, stiffness, lambdas, work, task, s, parity, r0, r1, nx, gamma, inv_dt2, first
                 )
     if chunks == 1:
         _rows_to_state(rows, q, 0, n)
