@@ -39,7 +39,9 @@ by one triangle that holds it, whose box holds the item's box, so two items whos
 have owners whose boxes overlap. Within each bucket, the pairs of triangles whose boxes overlap
 are taken, each pair in the one bucket that holds the lower corner of the boxes' overlap, and
 the vertices each owns are tested against the other triangle and the edges each owns against
-the other's edges; pairs closer than thickness plus both half-skins are listed. The cost is
+the other's edges: their boxes, then bounding spheres, then a separating axis through their
+centres (`_axis_apart`), then the exact distance; pairs closer than thickness plus both
+half-skins are listed. The cost is
 linear in the number of primitives, and the buckets are searched in parallel, in chunks whose
 lists are joined in a fixed order (the same lists on any number of threads). The lists are
 reused over substeps while no vertex has moved more than its half-skin relative to the cloth's
@@ -135,6 +137,9 @@ _CELL_FACTOR = 1.0
 
 _UNKNOWN = 2
 """`*_rest_close` value of a pair whose rest distance has not been needed yet."""
+
+_AXIS_MARGIN = 1.0 + 1e-9
+"""`_axis_apart` rejects a pair only when it is this many times the reach apart along the axis."""
 
 _TINY = 1e-30
 """Squared lengths [m^2] below this count as zero (guards every division by a length)."""
@@ -483,6 +488,43 @@ def _spheres_apart(center, radius, a, b, reach) -> bool:
     return dot3(x, x) >= gap * gap
 
 
+@njit(cache=True, inline="always")
+def _axis_apart(m, extent, reach) -> bool:
+    """A separating-axis test along m, the vector from one item's centre to the other's: True when
+    the items' projections on m are at least reach apart, so the items are too. extent: |m| times
+    how far the two projections reach towards each other from the centres (the gap along the axis
+    is |m| - extent / |m|), without a square root. Rounding cannot make it reject a pair that the
+    exact distance would list: reach is raised by _AXIS_MARGIN."""
+    ll = dot3(m, m)
+    gap = ll - extent
+    r = reach * _AXIS_MARGIN
+    return gap > 0.0 and gap * gap >= r * r * ll
+
+
+@njit(cache=True, inline="always")
+def _vt_apart(qb, center, v, kt, a, b, c, reach) -> bool:
+    """`_axis_apart` for vertex v and triangle abc (item kt), along the axis from the triangle's
+    centroid to the vertex: the triangle reaches max_k (x_k - centroid) . m towards the vertex.
+    In a flat sheet the vertices and triangles next to one another (the most common pairs that the
+    boxes and bounding spheres leave) are apart along it."""
+    g = _row(center, kt)
+    m = sub3(_row(qb, v), g)
+    extent = max(dot3(sub3(_row(qb, a), g), m), dot3(sub3(_row(qb, b), g), m), dot3(sub3(_row(qb, c), g), m))
+    return _axis_apart(m, extent, reach)
+
+
+@njit(cache=True, inline="always")
+def _ee_apart(qb, center, ke, kf, a0, a1, b0, b1, reach) -> bool:
+    """`_axis_apart` for edges a0-a1 and b0-b1 (items ke and kf), along the axis through their
+    midpoints: each reaches half its projection on it. Parallel edges side by side, the most common
+    pairs that the boxes and bounding spheres leave in a flat sheet, are apart along it."""
+    m = sub3(_row(center, ke), _row(center, kf))
+    extent = 0.5 * (
+        abs(dot3(sub3(_row(qb, a1), _row(qb, a0)), m)) + abs(dot3(sub3(_row(qb, b1), _row(qb, b0)), m))
+    )
+    return _axis_apart(m, extent, reach)
+
+
 @njit(cache=True)
 def _grid_arrays(sc):
     """The arrays that `_bucket_pairs` uses, as a plain tuple (a parallel loop cannot take the
@@ -572,6 +614,8 @@ def _bucket_pairs(g, order, p0, p1, vt0, vt1, ee0, ee1) -> tuple[int, int]:
                                 reach = thickness + skin[v] + max(skin[a], skin[b], skin[c])
                                 if _spheres_apart(center, radius, v, kb, reach):
                                     continue
+                                if _vt_apart(qb, center, v, kb, a, b, c, reach):
+                                    continue
                                 d = _vt_distance(qb, v, a, b, c)
                                 if d >= reach:
                                     continue
@@ -598,6 +642,8 @@ def _bucket_pairs(g, order, p0, p1, vt0, vt1, ee0, ee1) -> tuple[int, int]:
                                     continue
                                 reach = thickness + max(skin[a0], skin[a1]) + max(skin[b0], skin[b1])
                                 if _spheres_apart(center, radius, v_count + e, v_count + f, reach):
+                                    continue
+                                if _ee_apart(qb, center, v_count + e, v_count + f, a0, a1, b0, b1, reach):
                                     continue
                                 d = _ee_distance(qb, a0, a1, b0, b1)
                                 if d >= reach:
