@@ -10,8 +10,11 @@ the solver's default for mass-spring. Numba compiles before timing starts.
     python benchmarks/bench_self_collision.py --sizes 32 64 --duration 1.0 --solver mass-spring
 
 Prints, per n, milliseconds per substep with and without self-collision, their difference (the
-cost of self-collision) and its ratio to the rest of the step, then the log-log slope of cost
-against vertex count (1 = linear). Threads: set NUMBA_NUM_THREADS (1 gives the steadiest numbers
+cost of self-collision) and its ratio to the rest of the step, and the median time of one pair
+search (the broad phase of a list rebuild) on the state the run with self-collision left, then
+the log-log slope of cost against vertex count (1 = linear). The pair search is the same work
+every time it is repeated, so it compares two versions of the broad phase more steadily than the
+whole runs do, whose rebuilds come at times that any change of rounding moves. Threads: set NUMBA_NUM_THREADS (1 gives the steadiest numbers
 on a shared machine).
 """
 
@@ -32,6 +35,9 @@ from clothsim.cloth import grid_cloth
 
 PILE_SCENE = bundled_scene_path("pile")
 
+SEARCH_REPEATS = 15
+"""Pair searches timed per size, on the state at the end of the timed run."""
+
 
 def write_pile_cloth(path: Path, n: int, *, size: float = 1.0, bottom: float = 0.3, tilt_deg: float = 15.0):
     """The pile scene's cloth as an OBJ: an n x n grid of side `size` [m], standing on its lower
@@ -46,14 +52,28 @@ def write_pile_cloth(path: Path, n: int, *, size: float = 1.0, bottom: float = 0
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
 
 
-def time_run(scene, duration: float) -> tuple[float, int, dict]:
-    """Wall time [s] of `duration` simulated seconds, the substeps taken, self-collision stats."""
+def time_run(scene, duration: float) -> tuple[float, int, dict, clothsim.Simulation]:
+    """Wall time [s] of `duration` simulated seconds, the substeps taken, self-collision stats and
+    the simulation."""
     sim = clothsim.Simulation(scene)
     steps = max(1, round(duration * sim.substeps / sim.frame_dt))
     start = time.perf_counter()
     for _ in range(steps):
         sim.substep()
-    return time.perf_counter() - start, steps, sim.solver.self_collision.stats
+    return time.perf_counter() - start, steps, sim.solver.self_collision.stats, sim
+
+
+def time_search(sim, repeats: int = SEARCH_REPEATS) -> tuple[float, int, int]:
+    """Median wall time [ms] of the broad phase's pair search on the lists the run left (the same
+    positions and skins every time, `SelfCollision.search`) and the pairs it lists."""
+    sc = sim.solver.self_collision
+    sc.search()  # warm-up (and buffers grown)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        counts = sc.search()
+        times.append(time.perf_counter() - start)
+    return 1e3 * float(np.median(times)), *counts
 
 
 def main(argv=None) -> None:
@@ -78,10 +98,11 @@ def main(argv=None) -> None:
             warm = replace(scene, simulation=replace(scene.simulation, duration=1.0 / scene.simulation.fps))
             for on in (True, False):  # compile (cached after the first size)
                 time_run(replace(warm, cloth=replace(warm.cloth, self_collision=on)), 0.01)
-            t_on, steps, stats = time_run(
+            t_on, steps, stats, sim = time_run(
                 replace(scene, cloth=replace(scene.cloth, self_collision=True)), args.duration
             )
-            t_off, _, _ = time_run(
+            search_ms, n_vt, n_ee = time_search(sim)
+            t_off, _, _, _ = time_run(
                 replace(scene, cloth=replace(scene.cloth, self_collision=False)), args.duration
             )
             on_ms, off_ms = 1e3 * t_on / steps, 1e3 * t_off / steps
@@ -90,7 +111,8 @@ def main(argv=None) -> None:
                 f"n = {n:4d} ({n * n:6d} vertices, {steps} substeps): {on_ms:8.3f} ms/substep with "
                 f"self-collision, {off_ms:8.3f} without; self-collision {on_ms - off_ms:8.3f} ms = "
                 f"{(on_ms - off_ms) / off_ms:5.2f} x the rest of the step; "
-                f"rebuilds {stats['rebuilds']}, failsafe events {stats['failsafe_events']}",
+                f"rebuilds {stats['rebuilds']}, failsafe events {stats['failsafe_events']}; "
+                f"a pair search at the end {search_ms:.3f} ms ({n_vt} vertex-triangle, {n_ee} edge-edge pairs)",
                 flush=True,
             )
     if len(rows) >= 2:

@@ -25,7 +25,6 @@ from clothsim.self_collision import (
     SKIN_GAP_FRACTION,
     SKIN_MIN_FACTOR,
     SelfCollision,
-    _build_lists,
     point_triangle_closest,
     prevent_self_crossing,
     segment_segment_closest,
@@ -93,13 +92,10 @@ def test_broad_phase_lists_exactly_the_close_pairs(largest_skin):
     for trial in range(3):
         q = topology.rest_q + rng.normal(scale=0.01 * (trial + 1), size=topology.rest_q.shape)
         skin = rng.uniform(0.001, largest_skin, size=len(q))
-        while True:
-            a = sc.arrays
-            a.build_q[:] = q
-            a.skin[:] = skin
-            _build_lists(a)
-            if not sc.needs_retry():
-                break
+        sc.arrays.build_q[:] = q
+        sc.arrays.skin[:] = skin
+        sc.search()  # grows the buffers (new arrays, the same positions and skins) until they fit
+        a = sc.arrays
         vt = [(int(v), int(t)) for v, t in a.vt_pairs[: a.counts[0]]]
         ee = [tuple(sorted((int(e), int(f)))) for e, f in a.ee_pairs[: a.counts[1]]]
         expected_vt, expected_ee = _brute_force(a, q)

@@ -1450,6 +1450,17 @@ class SelfCollision:
         """Rebuild the pair lists at the next substep (after positions were set from outside)."""
         self.arrays.state[_FORCE_REBUILD] = 1.0
 
+    def search(self) -> tuple[int, int]:
+        """Search the pair lists anew at the current build positions and half-skins (the broad
+        phase of a rebuild, growing the buffers until they fit) and return the (vertex-triangle,
+        edge-edge) pair counts. For tests and benchmarks: on the same arrays the search is the
+        same work every time; it counts as a rebuild in `stats`."""
+        while True:
+            _build_lists(self.arrays)
+            if not self.needs_retry():
+                break
+        return int(self.arrays.counts[_VT_COUNT]), int(self.arrays.counts[_EE_COUNT])
+
     @property
     def stats(self) -> dict[str, int]:
         """Counters since construction: list rebuilds, contact corrections, failsafe events (substeps
