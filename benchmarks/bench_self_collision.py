@@ -14,8 +14,8 @@ cost of self-collision) and its ratio to the rest of the step, and the median ti
 search (the broad phase of a list rebuild) on the state the run with self-collision left, then
 the log-log slope of cost against vertex count (1 = linear). The pair search is the same work
 every time it is repeated, so it compares two versions of the broad phase more steadily than the
-whole runs do, whose rebuilds come at times that any change of rounding moves. Threads: set NUMBA_NUM_THREADS (1 gives the steadiest numbers
-on a shared machine).
+whole runs do, whose rebuilds come at times that any change of rounding moves. Threads: set
+NUMBA_NUM_THREADS (1 gives the steadiest numbers on a shared machine).
 """
 
 from __future__ import annotations
@@ -112,7 +112,8 @@ def main(argv=None) -> None:
                 f"self-collision, {off_ms:8.3f} without; self-collision {on_ms - off_ms:8.3f} ms = "
                 f"{(on_ms - off_ms) / off_ms:5.2f} x the rest of the step; "
                 f"rebuilds {stats['rebuilds']}, failsafe events {stats['failsafe_events']}; "
-                f"a pair search at the end {search_ms:.3f} ms ({n_vt} vertex-triangle, {n_ee} edge-edge pairs)",
+                f"a pair search at the end {search_ms:.3f} ms "
+                f"({n_vt} vertex-triangle, {n_ee} edge-edge pairs)",
                 flush=True,
             )
     if len(rows) >= 2:
