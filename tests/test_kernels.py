@@ -28,6 +28,7 @@ from clothsim.constraints import dihedral_angle, dihedral_angle_and_gradient
 from clothsim.materials import Material
 from clothsim.model import BEND_FLAT_ANGLE, build_model, grid_directions
 from clothsim.scene import SolverName, SphereSpec
+from clothsim.solvers.common import NORMALS_PARALLEL_MIN, accumulate_vertex_normals, normal_gather
 from clothsim.solvers.xpbd import (
     STENCIL_PARALLEL_MIN,
     STENCIL_TASK_ROWS,
@@ -560,3 +561,27 @@ def test_xpbd_uses_the_stencil_for_a_grid_and_blocks_for_a_mesh():
     assert XPBDSolver(mesh).layout == "blocks"
     with pytest.raises(ValueError, match="grid"):
         XPBDSolver(mesh, layout="stencil")
+
+
+@pytest.mark.parametrize("precision", [np.float32, np.float64])
+def test_parallel_vertex_normals_equal_the_serial_scatter(precision):
+    """The parallel gather of vertex normals (a cloth of NORMALS_PARALLEL_MIN triangles or more)
+    adds the same triangle normals in the same order as the serial scatter: the same bits, on a
+    crumpled 100 x 100 grid (19 602 triangles)."""
+    topology = grid_cloth((1.0, 1.0), (100, 100), (0.0, 0.0, 0.0))
+    rng = np.random.default_rng(3)
+    q = (topology.rest_q + rng.normal(scale=0.004, size=topology.rest_q.shape)).astype(precision)
+    tris = topology.tri_indices.astype(np.uint32)
+    starts, incident, tri_normals = normal_gather(tris, len(q), precision)
+    assert len(tris) >= NORMALS_PARALLEL_MIN and len(tri_normals) == len(tris)
+    gathered = np.zeros_like(q)
+    accumulate_vertex_normals(q, tris, gathered, starts, incident, tri_normals)
+    scattered = np.zeros_like(q)
+    accumulate_vertex_normals(q, tris, scattered, *normal_gather(tris[:10], len(q), precision))
+    assert np.array_equal(gathered, scattered)
+    a, b, c = (q[tris[:, k]].astype(np.float64) for k in range(3))
+    expected = np.zeros((len(q), 3))
+    for k in range(3):
+        np.add.at(expected, tris[:, k], np.cross(b - a, c - a))
+    # Cross products of ~1.6e-4 m^2 (1 cm edges), summed six at a time: float32 rounds at ~1e-11.
+    assert np.allclose(gathered, expected, rtol=0, atol=1e-9 if precision is np.float32 else 1e-15)

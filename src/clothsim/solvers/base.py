@@ -8,6 +8,7 @@ import numba
 import numpy as np
 
 from clothsim.self_collision import SelfCollision
+from clothsim.solvers.common import normal_gather
 from clothsim.solvers.launch import LaunchChooser
 
 __all__ = ["Solver"]
@@ -37,6 +38,7 @@ class Solver:
         self._gravity = model.gravity.reshape(1, 3).astype(model.dtype)
         # Unsigned copies of index arrays: Numba checks every signed index for wraparound.
         self._tri_indices = model.tri_indices.astype(np.uint32)
+        self._normal_gather = normal_gather(model.tri_indices, model.particle_count, model.dtype)
         self.self_collision = SelfCollision(model, enabled=False)
         self._threads = numba.get_num_threads()
         self.launch = LaunchChooser(enabled=self._threads > 1)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 from numba import njit, prange
 
 from clothsim.constraints import EPSILON_LENGTH
@@ -13,6 +14,8 @@ from clothsim.self_collision import prevent_self_crossing, solve_self_contacts
 
 __all__ = [
     "accumulate_vertex_normals",
+    "normal_gather",
+    "NORMALS_PARALLEL_MIN",
     "vertex_normals",
     "integrate_and_predict",
     "velocities_from_positions",
@@ -27,12 +30,57 @@ multiply-add (one rounding instead of two). No reassociation, no approximate fun
 infinity kept; the kernels run 10-20 per cent faster and stay deterministic on a given machine."""
 
 
-@njit(cache=True, fastmath=FUSED_MULTIPLY_ADD)
-def accumulate_vertex_normals(q, tri_indices, normals):
+NORMALS_PARALLEL_MIN = 16384
+"""A cloth with at least this many triangles gathers its vertex normals in parallel
+(`accumulate_vertex_normals`). Measured on the lecture's cloth, two threads, against the serial
+scatter: 38 -> 37 us at 64 x 64 (7938 triangles), 150 -> 88 us at 128 x 128, 635 -> 378 us at
+256 x 256."""
+
+
+def normal_gather(tri_indices: np.ndarray, vertex_count: int, dtype) -> tuple[np.ndarray, ...]:
+    """The arrays of `accumulate_vertex_normals`'s parallel gather for a mesh: the triangles at
+    each vertex in ascending order (starts (V + 1,) int64 into incident (3 T,) int32) and a scratch
+    of triangle normals (T, 3); empty arrays (the serial scatter) for fewer than
+    NORMALS_PARALLEL_MIN triangles."""
+    tris = np.asarray(tri_indices, np.int64)
+    if len(tris) < NORMALS_PARALLEL_MIN:
+        return np.zeros(1, np.int64), np.zeros(0, np.int32), np.zeros((0, 3), dtype)
+    corners = tris.ravel()
+    incident = (np.argsort(corners, kind="stable") // 3).astype(np.int32)  # per vertex, ascending
+    starts = np.zeros(vertex_count + 1, np.int64)
+    np.add.at(starts, corners + 1, 1)
+    return np.cumsum(starts), incident, np.zeros((len(tris), 3), dtype)
+
+
+@njit(cache=True, parallel=True, fastmath=FUSED_MULTIPLY_ADD)
+def accumulate_vertex_normals(q, tri_indices, normals, starts, incident, tri_normals):
     """Unnormalised vertex normals into normals (V, 3): at each vertex, the sum of the cross
     products (b - a) x (c - a) of its triangles (twice the area-weighted normal); q (V, 3) [m],
-    tri_indices (T, 3). Serial: a scatter over the triangles costs a few nanoseconds per
-    triangle, less than a parallel launch on a cloth of a few thousand particles."""
+    tri_indices (T, 3).
+
+    starts, incident, tri_normals: `normal_gather`. When they are given, the cross products go
+    into tri_normals and each vertex sums its own in parallel, in ascending triangle order: the
+    same additions in the same order as the serial scatter over the triangles, so the same bits.
+    When they are empty, the scatter runs on the calling thread (a few nanoseconds per triangle,
+    less than a parallel launch on a cloth of a few thousand particles)."""
+    if tri_normals.shape[0] > 0:
+        for t in prange(tri_indices.shape[0]):
+            a, b, c = tri_indices[t, 0], tri_indices[t, 1], tri_indices[t, 2]
+            e1x, e1y, e1z = q[b, 0] - q[a, 0], q[b, 1] - q[a, 1], q[b, 2] - q[a, 2]
+            e2x, e2y, e2z = q[c, 0] - q[a, 0], q[c, 1] - q[a, 1], q[c, 2] - q[a, 2]
+            tri_normals[t, 0] = e1y * e2z - e1z * e2y
+            tri_normals[t, 1] = e1z * e2x - e1x * e2z
+            tri_normals[t, 2] = e1x * e2y - e1y * e2x
+        zero = normals.dtype.type(0.0)
+        for i in prange(normals.shape[0]):
+            s0, s1, s2 = zero, zero, zero
+            for k in range(starts[i], starts[i + 1]):
+                t = incident[k]
+                s0 += tri_normals[t, 0]
+                s1 += tri_normals[t, 1]
+                s2 += tri_normals[t, 2]
+            normals[i, 0], normals[i, 1], normals[i, 2] = s0, s1, s2
+        return
     normals[:] = 0.0
     for t in range(tri_indices.shape[0]):
         a, b, c = tri_indices[t, 0], tri_indices[t, 1], tri_indices[t, 2]
@@ -56,7 +104,9 @@ def accumulate_vertex_normals(q, tri_indices, normals):
 def vertex_normals(q, tri_indices, normals):
     """Area-weighted unit vertex normals into normals (V, 3) (zero for a vertex whose triangles
     are all degenerate); q (V, 3) [m], tri_indices (T, 3)."""
-    accumulate_vertex_normals(q, tri_indices, normals)
+    accumulate_vertex_normals(
+        q, tri_indices, normals, np.zeros(1, np.int64), np.zeros(0, np.int32), np.zeros((0, 3), normals.dtype)
+    )
     one = normals.dtype.type(1.0)
     for i in range(normals.shape[0]):
         length = math.sqrt(normals[i, 0] ** 2 + normals[i, 1] ** 2 + normals[i, 2] ** 2)

@@ -363,6 +363,9 @@ def mass_spring_substep(
     accel,
     inv_mass,
     tri_indices,
+    normal_starts,
+    normal_incident,
+    tri_normals,
     gravity,
     drag,
     thickness,
@@ -389,7 +392,7 @@ def mass_spring_substep(
     from the adjacency lists (`spring_adjacency`); the other layout's arrays are then empty.
     """
     if drag > 0.0:
-        accumulate_vertex_normals(q, tri_indices, normals)
+        accumulate_vertex_normals(q, tri_indices, normals, normal_starts, normal_incident, tri_normals)
     if stencil_scratch.shape[0] > 0:
         stencil_forces_and_predict(
             q,
@@ -539,6 +542,7 @@ class MassSpringSolver(Solver):
             self._accel,
             model.particle_inv_mass,
             self._tri_indices,
+            *self._normal_gather,
             self._gravity,
             self._drag,
             self._thickness,

@@ -597,6 +597,9 @@ def xpbd_substep(
     touched,
     inv_mass,
     tri_indices,
+    normal_starts,
+    normal_incident,
+    tri_normals,
     gravity,
     drag,
     damping_time,
@@ -635,7 +638,7 @@ def xpbd_substep(
     other layout's arrays are then empty.
     """
     if drag > 0.0:
-        accumulate_vertex_normals(q, tri_indices, normals)
+        accumulate_vertex_normals(q, tri_indices, normals, normal_starts, normal_incident, tri_normals)
     integrate_and_predict(q, qd, gravity, inv_mass, normals, drag, dt, q_out, qd_out)
     detect_contacts(
         colliders,
@@ -768,6 +771,7 @@ class XPBDSolver(Solver):
             self._touched,
             model.particle_inv_mass,
             self._tri_indices,
+            *self._normal_gather,
             self._gravity,
             model.drag,
             model.damping_time,
