@@ -28,7 +28,12 @@ from clothsim.constraints import dihedral_angle, dihedral_angle_and_gradient
 from clothsim.materials import Material
 from clothsim.model import BEND_FLAT_ANGLE, build_model, grid_directions
 from clothsim.scene import SolverName, SphereSpec
-from clothsim.solvers.common import NORMALS_PARALLEL_MIN, accumulate_vertex_normals, normal_gather
+from clothsim.solvers.common import (
+    NORMALS_PARALLEL_MIN,
+    accumulate_vertex_normals,
+    normal_gather,
+    scatter_vertex_normals,
+)
 from clothsim.solvers.xpbd import (
     STENCIL_PARALLEL_MIN,
     STENCIL_TASK_ROWS,
@@ -577,7 +582,7 @@ def test_parallel_vertex_normals_equal_the_serial_scatter(precision):
     gathered = np.zeros_like(q)
     accumulate_vertex_normals(q, tris, gathered, starts, incident, tri_normals)
     scattered = np.zeros_like(q)
-    accumulate_vertex_normals(q, tris, scattered, *normal_gather(tris[:10], len(q), precision))
+    scatter_vertex_normals(q, tris, scattered)
     assert np.array_equal(gathered, scattered)
     a, b, c = (q[tris[:, k]].astype(np.float64) for k in range(3))
     expected = np.zeros((len(q), 3))

@@ -14,6 +14,7 @@ from clothsim.self_collision import prevent_self_crossing, solve_self_contacts
 
 __all__ = [
     "accumulate_vertex_normals",
+    "scatter_vertex_normals",
     "normal_gather",
     "NORMALS_PARALLEL_MIN",
     "vertex_normals",
@@ -33,8 +34,8 @@ infinity kept; the kernels run 10-20 per cent faster and stay deterministic on a
 NORMALS_PARALLEL_MIN = 16384
 """A cloth with at least this many triangles gathers its vertex normals in parallel
 (`accumulate_vertex_normals`). Measured on the lecture's cloth, two threads, against the serial
-scatter: 38 -> 37 us at 64 x 64 (7938 triangles), 150 -> 88 us at 128 x 128, 635 -> 378 us at
-256 x 256."""
+scatter (`scatter_vertex_normals`): 38 -> 37 us at 64 x 64 (7938 triangles), 150 -> 88 us at
+128 x 128, 635 -> 378 us at 256 x 256."""
 
 
 def normal_gather(tri_indices: np.ndarray, vertex_count: int, dtype) -> tuple[np.ndarray, ...]:
@@ -52,43 +53,24 @@ def normal_gather(tri_indices: np.ndarray, vertex_count: int, dtype) -> tuple[np
     return np.cumsum(starts), incident, np.zeros((len(tris), 3), dtype)
 
 
-@njit(cache=True, parallel=True, fastmath=FUSED_MULTIPLY_ADD)
-def accumulate_vertex_normals(q, tri_indices, normals, starts, incident, tri_normals):
+@njit(cache=True, fastmath=FUSED_MULTIPLY_ADD, inline="always")
+def _triangle_normal(q, a, b, c):
+    """(b - a) x (c - a) of the triangle abc of q (V, 3) (twice its area times its unit normal)."""
+    e1x, e1y, e1z = q[b, 0] - q[a, 0], q[b, 1] - q[a, 1], q[b, 2] - q[a, 2]
+    e2x, e2y, e2z = q[c, 0] - q[a, 0], q[c, 1] - q[a, 1], q[c, 2] - q[a, 2]
+    return e1y * e2z - e1z * e2y, e1z * e2x - e1x * e2z, e1x * e2y - e1y * e2x
+
+
+@njit(cache=True, fastmath=FUSED_MULTIPLY_ADD)
+def scatter_vertex_normals(q, tri_indices, normals):
     """Unnormalised vertex normals into normals (V, 3): at each vertex, the sum of the cross
     products (b - a) x (c - a) of its triangles (twice the area-weighted normal); q (V, 3) [m],
-    tri_indices (T, 3).
-
-    starts, incident, tri_normals: `normal_gather`. When they are given, the cross products go
-    into tri_normals and each vertex sums its own in parallel, in ascending triangle order: the
-    same additions in the same order as the serial scatter over the triangles, so the same bits.
-    When they are empty, the scatter runs on the calling thread (a few nanoseconds per triangle,
-    less than a parallel launch on a cloth of a few thousand particles)."""
-    if tri_normals.shape[0] > 0:
-        for t in prange(tri_indices.shape[0]):
-            a, b, c = tri_indices[t, 0], tri_indices[t, 1], tri_indices[t, 2]
-            e1x, e1y, e1z = q[b, 0] - q[a, 0], q[b, 1] - q[a, 1], q[b, 2] - q[a, 2]
-            e2x, e2y, e2z = q[c, 0] - q[a, 0], q[c, 1] - q[a, 1], q[c, 2] - q[a, 2]
-            tri_normals[t, 0] = e1y * e2z - e1z * e2y
-            tri_normals[t, 1] = e1z * e2x - e1x * e2z
-            tri_normals[t, 2] = e1x * e2y - e1y * e2x
-        zero = normals.dtype.type(0.0)
-        for i in prange(normals.shape[0]):
-            s0, s1, s2 = zero, zero, zero
-            for k in range(starts[i], starts[i + 1]):
-                t = incident[k]
-                s0 += tri_normals[t, 0]
-                s1 += tri_normals[t, 1]
-                s2 += tri_normals[t, 2]
-            normals[i, 0], normals[i, 1], normals[i, 2] = s0, s1, s2
-        return
+    tri_indices (T, 3). A serial scatter over the triangles: a few nanoseconds per triangle, less
+    than a parallel launch on a cloth of a few thousand particles."""
     normals[:] = 0.0
     for t in range(tri_indices.shape[0]):
         a, b, c = tri_indices[t, 0], tri_indices[t, 1], tri_indices[t, 2]
-        e1x, e1y, e1z = q[b, 0] - q[a, 0], q[b, 1] - q[a, 1], q[b, 2] - q[a, 2]
-        e2x, e2y, e2z = q[c, 0] - q[a, 0], q[c, 1] - q[a, 1], q[c, 2] - q[a, 2]
-        nx = e1y * e2z - e1z * e2y
-        ny = e1z * e2x - e1x * e2z
-        nz = e1x * e2y - e1y * e2x
+        nx, ny, nz = _triangle_normal(q, a, b, c)
         normals[a, 0] += nx
         normals[a, 1] += ny
         normals[a, 2] += nz
@@ -100,13 +82,35 @@ def accumulate_vertex_normals(q, tri_indices, normals, starts, incident, tri_nor
         normals[c, 2] += nz
 
 
+@njit(cache=True, parallel=True, fastmath=FUSED_MULTIPLY_ADD)
+def accumulate_vertex_normals(q, tri_indices, normals, starts, incident, tri_normals):
+    """`scatter_vertex_normals`, in parallel when starts, incident and tri_normals
+    (`normal_gather`) are not empty: the cross products go into tri_normals and each vertex sums
+    its own in ascending triangle order, the same additions in the same order as the scatter, so
+    the same bits."""
+    if tri_normals.shape[0] == 0:
+        scatter_vertex_normals(q, tri_indices, normals)
+        return
+    for t in prange(tri_indices.shape[0]):
+        tri_normals[t, 0], tri_normals[t, 1], tri_normals[t, 2] = _triangle_normal(
+            q, tri_indices[t, 0], tri_indices[t, 1], tri_indices[t, 2]
+        )
+    zero = normals.dtype.type(0.0)
+    for i in prange(normals.shape[0]):
+        s0, s1, s2 = zero, zero, zero
+        for k in range(starts[i], starts[i + 1]):
+            t = incident[k]
+            s0 += tri_normals[t, 0]
+            s1 += tri_normals[t, 1]
+            s2 += tri_normals[t, 2]
+        normals[i, 0], normals[i, 1], normals[i, 2] = s0, s1, s2
+
+
 @njit(cache=True)
 def vertex_normals(q, tri_indices, normals):
     """Area-weighted unit vertex normals into normals (V, 3) (zero for a vertex whose triangles
     are all degenerate); q (V, 3) [m], tri_indices (T, 3)."""
-    accumulate_vertex_normals(
-        q, tri_indices, normals, np.zeros(1, np.int64), np.zeros(0, np.int32), np.zeros((0, 3), normals.dtype)
-    )
+    scatter_vertex_normals(q, tri_indices, normals)
     one = normals.dtype.type(1.0)
     for i in range(normals.shape[0]):
         length = math.sqrt(normals[i, 0] ** 2 + normals[i, 1] ** 2 + normals[i, 2] ** 2)
