@@ -20,7 +20,6 @@ from clothsim.materials import MATERIAL_PRESETS
 from clothsim.model import build_model
 from clothsim.scene import ClothSpec, Scene, SimulationSettings, SolverName, SphereSpec, grid_pin_names
 from clothsim.self_collision import (
-    _WINDOW,
     CCD_GAP_FACTOR,
     SKIN_COARSE_FACTOR,
     SKIN_GAP_FRACTION,
@@ -64,42 +63,25 @@ def _stage(sc: SelfCollision, model, q_prev, q, *, proximity: bool = True) -> np
 # Broad phase.
 
 
-def _brute_force(a, qb, u, window):
-    """Every vertex-triangle and edge-edge pair (sharing no vertex) that the broad phase must list,
-    by testing all of them: the items' boxes over their predicted paths qb + s u (0 <= s <=
-    window), padded by half the thickness plus their half-skins, overlap, and their distance at qb
-    less the window times the largest relative displacement u of a vertex of one side and one of
-    the other is below thickness plus both sides' half-skins."""
+def _brute_force(a, qb):
+    """Every vertex-triangle and edge-edge pair (sharing no vertex) closer than thickness plus
+    both sides' half-skins, by testing all of them."""
     tris, edges, skin, th = a.tri_indices, a.edge_indices, a.skin, a.thickness[0]
-    ends = np.stack([qb, qb + window * u])
-
-    def box(items):
-        pad = 0.5 * th + skin[items].max()
-        return ends[:, items].min(axis=(0, 1)) - pad, ends[:, items].max(axis=(0, 1)) + pad
-
-    def overlap(p, r):
-        (lo1, hi1), (lo2, hi2) = box(p), box(r)
-        return bool(np.all(lo1 <= hi2) and np.all(lo2 <= hi1))
-
-    def sweep(p, r):
-        return window * max(np.linalg.norm(u[i] - u[j]) for i in p for j in r)
-
     vt, ee = set(), set()
     for t, (x, y, z) in enumerate(tris):
         for v in range(len(qb)):
-            if v in (x, y, z) or not overlap([v], [x, y, z]):
+            if v in (x, y, z):
                 continue
             d2, _, _, _ = point_triangle_closest(tuple(qb[v]), tuple(qb[x]), tuple(qb[y]), tuple(qb[z]))
-            if math.sqrt(d2) - sweep([v], [x, y, z]) < th + skin[v] + max(skin[x], skin[y], skin[z]):
+            if math.sqrt(d2) < th + skin[v] + max(skin[x], skin[y], skin[z]):
                 vt.add((v, t))
     for e in range(len(edges)):
         for f in range(e + 1, len(edges)):
             (a0, a1), (b0, b1) = edges[e], edges[f]
-            if len({a0, a1, b0, b1}) < 4 or not overlap([a0, a1], [b0, b1]):
+            if len({a0, a1, b0, b1}) < 4:
                 continue
             d2, _, _ = segment_segment_closest(tuple(qb[a0]), tuple(qb[a1]), tuple(qb[b0]), tuple(qb[b1]))
-            reach = th + max(skin[a0], skin[a1]) + max(skin[b0], skin[b1])
-            if math.sqrt(d2) - sweep([a0, a1], [b0, b1]) < reach:
+            if math.sqrt(d2) < th + max(skin[a0], skin[a1]) + max(skin[b0], skin[b1]):
                 ee.add((e, f))
     return vt, ee
 
@@ -145,12 +127,10 @@ def test_separating_axis_on_a_flat_sheet_and_at_coincident_centres():
     assert not _vt_apart(tri, center, 0, 1, 1, 2, 3, 0.0101)
 
 
-@pytest.mark.parametrize("largest_skin, speed", [(0.01, 0.0), (0.08, 0.0), (0.01, 0.004)])
-def test_broad_phase_lists_exactly_the_close_pairs(largest_skin, speed):
+@pytest.mark.parametrize("largest_skin", [0.01, 0.08])
+def test_broad_phase_lists_exactly_the_close_pairs(largest_skin):
     """Crumpled cloths with uneven skins (large ones put many cells of one box in one bucket of
-    the small test table), at rest or with predicted displacements of up to `speed` per substep
-    over a window of 3.5 substeps: the hashed grid lists every pair that can come close on the
-    predicted paths, once, and nothing else."""
+    the small test table): the hashed grid lists every close pair, once, and nothing else."""
     rng = np.random.default_rng(1)
     topology = grid_cloth((0.3, 0.3), (10, 10), (0.0, 0.0, 0.0))
     model = build_model(topology, COTTON, dtype=np.float64)
@@ -158,32 +138,16 @@ def test_broad_phase_lists_exactly_the_close_pairs(largest_skin, speed):
     for trial in range(3):
         q = topology.rest_q + rng.normal(scale=0.01 * (trial + 1), size=topology.rest_q.shape)
         skin = rng.uniform(0.001, largest_skin, size=len(q))
-        u = rng.uniform(-speed, speed, size=q.shape)
         sc.arrays.build_q[:] = q
-        sc.arrays.build_u[:] = u
         sc.arrays.skin[:] = skin
-        sc.arrays.state[_WINDOW] = 3.5
         sc.search()  # grows the buffers (new arrays, the same positions and skins) until they fit
         a = sc.arrays
         vt = [(int(v), int(t)) for v, t in a.vt_pairs[: a.counts[0]]]
         ee = [tuple(sorted((int(e), int(f)))) for e, f in a.ee_pairs[: a.counts[1]]]
-        expected_vt, expected_ee = _brute_force(a, q, u, 3.5)
+        expected_vt, expected_ee = _brute_force(a, q)
         assert len(vt) == len(set(vt)) and len(ee) == len(set(ee))
         assert set(vt) == expected_vt
         assert set(ee) == expected_ee
-        # Whatever comes within reach on the predicted paths is listed (sampled along the window).
-        reach = a.thickness[0] + 2.0 * largest_skin
-        for s in np.linspace(0.0, 3.5, 8 if speed else 1):
-            qs = q + s * u
-            close_vt, close_ee = _close_pairs(qs, a.tri_indices, a.edge_indices, reach)
-            for v, t in close_vt - set(vt):
-                x, y, z = a.tri_indices[t]
-                d2 = point_triangle_closest(tuple(qs[v]), tuple(qs[x]), tuple(qs[y]), tuple(qs[z]))[0]
-                assert math.sqrt(d2) >= a.thickness[0] + skin[v] + skin[[x, y, z]].max()
-            for e, f in close_ee - set(ee):
-                (a0, a1), (b0, b1) = a.edge_indices[e], a.edge_indices[f]
-                d2 = segment_segment_closest(tuple(qs[a0]), tuple(qs[a1]), tuple(qs[b0]), tuple(qs[b1]))[0]
-                assert math.sqrt(d2) >= a.thickness[0] + skin[[a0, a1]].max() + skin[[b0, b1]].max()
 
 
 # --------------------------------------------------------------------------------------------
@@ -472,9 +436,9 @@ def _close_pairs(q, tris, edges, reach):
 
 
 def test_lists_hold_every_touching_pair_at_every_substep(tmp_path):
-    """The pair lists, reused over substeps on the predicted paths, hold every pair closer than the
-    thickness at the end of every substep of the pile (brute force), while the cloth falls, lands
-    and folds; and they are reused (far fewer rebuilds than substeps)."""
+    """The pair lists, reused over substeps while no vertex has left its skin, hold every pair
+    closer than the thickness at the end of every substep of the pile (brute force), while the
+    cloth falls, lands and folds; and they are reused (far fewer rebuilds than substeps)."""
     sim = clothsim.Simulation(_pile(tmp_path, n=12, duration=1.0))
     sc = sim.solver.self_collision
     tris, edges = sc.arrays.tri_indices, sc.arrays.edge_indices

@@ -33,39 +33,25 @@ rebuild, see Broad phase):
    moving collider sweeps a vertex against the cloth, the collider wins).
 
 Broad phase (Ten Minute Physics, "Spatial hashing", with boxes instead of points): the boxes of all
-vertices, edges and triangles (over their predicted paths, below) are padded by half the thickness
-plus a per-vertex half-skin. Only
+vertices, edges and triangles are padded by half the thickness plus a per-vertex half-skin. Only
 the triangles' boxes are counting-sorted into a hashed grid: every vertex and every edge is owned
 by one triangle that holds it, whose box holds the item's box, so two items whose boxes overlap
 have owners whose boxes overlap. Within each bucket, the pairs of triangles whose boxes overlap
 are taken, each pair in the one bucket that holds the lower corner of the boxes' overlap, and
 the vertices each owns are tested against the other triangle and the edges each owns against
 the other's edges (their boxes, then bounding spheres, then a separating axis through their
-centres, `_axis_apart`, then the exact distance, each with the reach widened by the pair's
-predicted drift). The cost is linear in the number of primitives, and the buckets are
+centres, `_axis_apart`, then the exact distance); pairs closer than thickness plus both
+half-skins are listed. The cost is linear in the number of primitives, and the buckets are
 searched in parallel, in chunks whose lists are joined in a fixed order (the same lists on any
-number of threads).
-
-The lists hold for a window of substeps on predicted paths (Verlet lists with a skin, extended by
-a linear prediction): each vertex is predicted to go on with its displacement of the last
-substep relative to the cloth's mean motion. The boxes cover the items' predicted paths over the
-window, and a pair is listed when its distance at the rebuild, less the window times the largest
-relative predicted displacement of a vertex of one side and one of the other (a bound on how
-fast the distance of two convex items changes), is below thickness plus both half-skins. The
-lists are reused while the window lasts and no vertex strays more than its half-skin from its
-predicted path (relative to the mean motion): a pair's distance is invariant under a common
-translation and differs from that of the predicted positions by at most the two sides'
-deviations, so every pair that can come within `thickness` is listed. The window is as long as
-keeps the 99th percentile of the predicted paths within PREDICTION_SWEEP skin floors (2 to 64
-substeps), and a vertex's half-skin grows with how far it strays from its prediction in the
-substep of the rebuild. So cloth that moves smoothly (falling, swinging, sliding over a
-collider) keeps its lists for many substeps whatever its speed, and the motion that a prediction
-misses (an impact, a fold) rebuilds them with a longer reach.
-
-Pair lists live in preallocated buffers; when a rebuild needs more room the stage sets a flag, and
-`SelfCollision.needs_retry` grows the buffers so that the solver repeats the substep from the same
-input state, with the lists rebuilt at its start (a run that grows its buffers is as
-deterministic as any other).
+number of threads). The lists are reused over substeps while no vertex has moved more than its
+half-skin relative to the cloth's mean motion since they were built (a pair's distance is
+invariant under a common translation and changes by at most the two sides' relative
+displacements, so every pair that can come within `thickness` is listed); the half-skin of a
+vertex grows with its motion, so fast motion rebuilds the lists with a longer reach instead of
+being capped. Pair lists live in preallocated buffers; when a rebuild needs more room the stage
+sets a flag, and `SelfCollision.needs_retry` grows the buffers so that the solver repeats the
+substep from the same input state, with the lists rebuilt at its start (a run that grows its
+buffers is as deterministic as any other).
 
 Pairs that are closer than `thickness` in the cloth's rest shape (neighbours on a fine mesh) get no
 proximity response, which would fight the cloth's own elasticity; they still get continuous
@@ -100,9 +86,6 @@ __all__ = [
     "SKIN_GAP_FRACTION",
     "skin_floor",
     "SKIN_GROWTH",
-    "PREDICTION_SWEEP",
-    "PREDICTION_WINDOW_MIN",
-    "PREDICTION_WINDOW_MAX",
     "CCD_GAP_FACTOR",
     "CCD_SEPARATION",
     "CCD_MAX_ITERATIONS",
@@ -123,18 +106,9 @@ SKIN_GAP_FRACTION = 0.9
 distance between the nearest primitives that share no vertex."""
 
 SKIN_GROWTH = 4.0
-"""A vertex's half-skin, in multiples of how far it strays from its predicted path in the substep
-of the rebuild (at least `skin_floor`)."""
-
-PREDICTION_SWEEP = 3.0
-"""The lists are built for a window of substeps in which the 99th percentile of the vertices'
-predicted motion (relative to the cloth's mean motion) is this many `skin_floor`s long ..."""
-
-PREDICTION_WINDOW_MIN = 2.0
-"""... but no fewer substeps than this (fast motion sweeps longer boxes instead) ..."""
-
-PREDICTION_WINDOW_MAX = 64.0
-"""... and no more (slow motion)."""
+"""A vertex's half-skin, in multiples of its displacement (relative to the cloth's mean motion)
+from the middle of the substep in which the lists are built: they stay valid for about
+(SKIN_GROWTH - 1) / 2 more substeps of the same motion."""
 
 CCD_GAP_FACTOR = 0.1
 """Continuous detection reports a pair that comes closer than this times the thickness ..."""
@@ -176,8 +150,8 @@ _VT_COUNT, _EE_COUNT, _ENTRIES, _OVERFLOW, _REBUILDS, _REVERTED, _FAILSAFE, _ALL
 )
 _COUNTS_SIZE = 9
 # Indices into SelfCollisionArrays.state.
-_FORCE_REBUILD, _PEAK_STEP, _AGE, _WINDOW = 0, 1, 2, 3
-_STATE_SIZE = 4
+_FORCE_REBUILD, _PEAK_STEP = 0, 1
+_STATE_SIZE = 2
 
 
 class SelfCollisionArrays(NamedTuple):
@@ -187,10 +161,8 @@ class SelfCollisionArrays(NamedTuple):
         enabled: 1 to handle self-collision, 0 to skip both stages, shape (1,), int64.
         thickness: collision thickness [m], shape (1,), float64.
         friction: cloth-on-cloth Coulomb coefficient, shape (1,), float64.
-        state: a force-rebuild flag, the longest step [m] of a free vertex that the failsafe was
-            given since `SelfCollision.take_peak_step` (before it shortened any), the age of the
-            lists (the start of the substep, in substeps after the start of the rebuild's) and their
-            window (the age up to which they hold), shape (4,), float64.
+        state: a force-rebuild flag and the longest step [m] of a free vertex that the failsafe was
+            given since `SelfCollision.take_peak_step` (before it shortened any), shape (2,), float64.
         colliders: the scene's colliders (`clothsim.colliders.ColliderArrays`, posed in place for
             every substep): the failsafe projects the vertices it moves out of them.
         contact_thickness: the cloth's collision thickness against colliders [m], shape (1,).
@@ -201,28 +173,20 @@ class SelfCollisionArrays(NamedTuple):
         edge_indices: unique edges, shape (E, 2), int32.
         rest_q: rest positions [m], shape (V, 3), float64.
         build_q: positions [m] at which the lists were built, shape (V, 3), float64.
-        build_u: each vertex's predicted displacement per substep [m] relative to the mean (its
-            displacement in the substep before the rebuild), shape (V, 3), float64.
-        last_step: each vertex's displacement [m] in the last substep, shape (V, 3), float64.
-        deviation: distance [m] of each vertex, relative to the mean motion, from its predicted
-            path build_q + age build_u, (V,), float64.
+        deviation: displacement [m] of each vertex from build_q relative to the mean, (V,), float64.
         skin: half-skin [m] of each vertex: the lists stay valid while deviation <= skin, (V,).
         skin_min: the smallest half-skin [m] (`skin_floor`), shape (1,), float64.
         vt_pairs: (vertex, triangle) candidates, shape (capacity, 2), int32.
         vt_distance: their distance [m] at build_q, shape (capacity,), float64.
-        vt_speed: a bound [m per substep] on how fast their predicted distance changes: the
-            largest relative build_u of a vertex of one side and one of the other, (capacity,).
         vt_rest_close: 1 where the pair is closer than thickness at rest, 0 where not, 2 until it
             is first needed, shape (capacity,), uint8.
-        ee_pairs, ee_distance, ee_speed, ee_rest_close: the same for (edge, edge) candidates.
+        ee_pairs, ee_distance, ee_rest_close: the same for (edge, edge) candidates.
         active: indices of the pairs in reach this substep (vertex-triangle first), (2 capacity,), int64.
         active_ref: reference normal of each active pair from the start positions, (2 capacity, 3).
         active_lambda: accumulated normal correction of each active pair [m], (2 capacity,).
-        item_lo, item_hi: padded boxes [m] of vertices, edges and triangles (in that order) over
-            their predicted paths in the window, shape (V + E + T, 3), float64; item_pad: their
-            padding [m], (V + E + T,).
-        item_center, item_radius: bounding spheres [m] of the items at build_q, (V + E + T, 3) and
-            (V + E + T,).
+        item_lo, item_hi: padded boxes [m] of vertices, edges and triangles (in that order),
+            shape (V + E + T, 3), float64; item_pad: their padding [m], (V + E + T,).
+        item_center, item_radius: bounding spheres [m] of the items, (V + E + T, 3) and (V + E + T,).
         cell_start: hashed grid, bucket h holds cell_entries[cell_start[h]:cell_start[h + 1]],
             shape (table + 1,), int64.
         cell_entries: rows (triangle, cell key, corner mask) of the buckets, shape (entry
@@ -247,18 +211,14 @@ class SelfCollisionArrays(NamedTuple):
     edge_indices: np.ndarray
     rest_q: np.ndarray
     build_q: np.ndarray
-    build_u: np.ndarray
-    last_step: np.ndarray
     deviation: np.ndarray
     skin: np.ndarray
     skin_min: np.ndarray
     vt_pairs: np.ndarray
     vt_distance: np.ndarray
-    vt_speed: np.ndarray
     vt_rest_close: np.ndarray
     ee_pairs: np.ndarray
     ee_distance: np.ndarray
-    ee_speed: np.ndarray
     ee_rest_close: np.ndarray
     active: np.ndarray
     active_ref: np.ndarray
@@ -424,38 +384,25 @@ def _hash(ix, iy, iz, mask):
     return np.int64(x & np.uint64(mask))
 
 
-@njit(cache=True, inline="always")
-def _swept(qb, u, window, i, d):
-    """The lowest and highest coordinate d [m] of vertex i on its predicted path qb + s u, s from
-    0 (the start of the substep of the rebuild) to window."""
-    x0 = qb[i, d]
-    x1 = qb[i, d] + window * u[i, d]
-    return min(x0, x1), max(x0, x1)
-
-
 @njit(cache=True)
-def _item_box(qb, u, window, edges, tris, skin, half, lo, hi, pad, center, radius, k):
-    """Box of item k (vertices, then edges, then triangles) over its predicted path in the window,
-    padded by half the thickness (half) plus the item's half-skin (the largest of its vertices'),
-    and its bounding sphere at qb: two items' boxes overlap whenever the items come closer than
-    thickness + their half-skins on their predicted paths."""
+def _item_box(qb, edges, tris, skin, half, lo, hi, pad, center, radius, k):
+    """Box and bounding sphere of item k (vertices, then edges, then triangles) at qb, padded by
+    half the thickness (half) plus the item's half-skin (the largest of its vertices'): two items'
+    boxes overlap whenever the items are closer than thickness + their half-skins."""
     v_count, e_count = qb.shape[0], edges.shape[0]
     if k < v_count:
         pad[k] = half + skin[k]
         radius[k] = 0.0
         for d in range(3):
-            x0, x1 = _swept(qb, u, window, k, d)
-            lo[k, d] = x0 - pad[k]
-            hi[k, d] = x1 + pad[k]
+            lo[k, d] = qb[k, d] - pad[k]
+            hi[k, d] = qb[k, d] + pad[k]
             center[k, d] = qb[k, d]
     elif k < v_count + e_count:
         a, b = edges[k - v_count, 0], edges[k - v_count, 1]
         pad[k] = half + max(skin[a], skin[b])
         for d in range(3):
-            a0, a1 = _swept(qb, u, window, a, d)
-            b0, b1 = _swept(qb, u, window, b, d)
-            lo[k, d] = min(a0, b0) - pad[k]
-            hi[k, d] = max(a1, b1) + pad[k]
+            lo[k, d] = min(qb[a, d], qb[b, d]) - pad[k]
+            hi[k, d] = max(qb[a, d], qb[b, d]) + pad[k]
             center[k, d] = 0.5 * (qb[a, d] + qb[b, d])
         radius[k] = 0.5 * math.sqrt(dot3(sub3(_row(qb, a), _row(qb, b)), sub3(_row(qb, a), _row(qb, b))))
     else:
@@ -463,11 +410,8 @@ def _item_box(qb, u, window, edges, tris, skin, half, lo, hi, pad, center, radiu
         a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
         pad[k] = half + max(skin[a], skin[b], skin[c])
         for d in range(3):
-            a0, a1 = _swept(qb, u, window, a, d)
-            b0, b1 = _swept(qb, u, window, b, d)
-            c0, c1 = _swept(qb, u, window, c, d)
-            lo[k, d] = min(a0, b0, c0) - pad[k]
-            hi[k, d] = max(a1, b1, c1) + pad[k]
+            lo[k, d] = min(qb[a, d], qb[b, d], qb[c, d]) - pad[k]
+            hi[k, d] = max(qb[a, d], qb[b, d], qb[c, d]) + pad[k]
             center[k, d] = (qb[a, d] + qb[b, d] + qb[c, d]) / 3.0
         m = _row(center, k)
         radius[k] = math.sqrt(
@@ -483,12 +427,11 @@ def _item_box(qb, u, window, edges, tris, skin, half, lo, hi, pad, center, radiu
 def _item_boxes(sc, qb):
     """`_item_box` of every item."""
     half = 0.5 * sc.thickness[0]
-    u, window = sc.build_u, sc.state[_WINDOW]
     skin, edges, tris = sc.skin, sc.edge_indices, sc.tri_indices
     lo, hi, pad, center, radius = sc.item_lo, sc.item_hi, sc.item_pad, sc.item_center, sc.item_radius
     # _item_box stays a call: inlined into this loop, Numba 0.68 dropped its radius stores.
     for k in prange(lo.shape[0]):
-        _item_box(qb, u, window, edges, tris, skin, half, lo, hi, pad, center, radius, k)
+        _item_box(qb, edges, tris, skin, half, lo, hi, pad, center, radius, k)
 
 
 @njit(cache=True)
@@ -582,31 +525,6 @@ def _ee_apart(qb, center, ke, kf, a0, a1, b0, b1, reach) -> bool:
     return _axis_apart(m, extent, reach)
 
 
-@njit(cache=True, inline="always")
-def _squared_gap(u, i, j) -> float:
-    x = sub3(_row(u, i), _row(u, j))
-    return dot3(x, x)
-
-
-@njit(cache=True, inline="always")
-def _vt_speed(u, v, a, b, c) -> float:
-    """The largest relative predicted displacement per substep [m] of vertex v and a vertex of
-    triangle abc: their distance on the predicted paths changes by at most this per substep (each
-    point of the triangle is a convex combination of its vertices)."""
-    return math.sqrt(max(_squared_gap(u, v, a), _squared_gap(u, v, b), _squared_gap(u, v, c)))
-
-
-@njit(cache=True, inline="always")
-def _ee_speed(u, a0, a1, b0, b1) -> float:
-    """`_vt_speed` for edges a0-a1 and b0-b1."""
-    return math.sqrt(
-        max(
-            max(_squared_gap(u, a0, b0), _squared_gap(u, a0, b1)),
-            max(_squared_gap(u, a1, b0), _squared_gap(u, a1, b1)),
-        )
-    )
-
-
 @njit(cache=True)
 def _grid_arrays(sc):
     """The arrays that `_bucket_pairs` uses, as a plain tuple (a parallel loop cannot take the
@@ -625,15 +543,11 @@ def _grid_arrays(sc):
         sc.cell_start,
         sc.item_center,
         sc.item_radius,
-        sc.build_u,
-        sc.state,
         sc.vt_pairs,
         sc.vt_distance,
-        sc.vt_speed,
         sc.vt_rest_close,
         sc.ee_pairs,
         sc.ee_distance,
-        sc.ee_speed,
         sc.ee_rest_close,
     )
 
@@ -650,12 +564,9 @@ def _bucket_pairs(g, order, p0, p1, vt0, vt1, ee0, ee1) -> tuple[int, int]:
     `_build_lists`) into rows vt0 <= k < vt1 of the vertex-triangle buffers and ee0 <= k < ee1 of
     the edge-edge ones. Returns how many pairs of each kind the buckets hold (pairs beyond a slice
     are counted, not written). g: the `_grid_arrays` tuple."""
-    qb, tris, edges, owned, thickness_, skin, ent, grouped, lo, hi, cell_start, center, radius, u, state = g[
-        :15
-    ]
-    vt_pairs, vt_distance, vt_speed, vt_rest_close, ee_pairs, ee_distance, ee_speed, ee_rest_close = g[15:]
+    qb, tris, edges, owned, thickness_, skin, ent, grouped, lo, hi, cell_start, center, radius = g[:13]
+    vt_pairs, vt_distance, vt_rest_close, ee_pairs, ee_distance, ee_rest_close = g[13:]
     thickness = thickness_[0]
-    window = state[_WINDOW]
     v_count = qb.shape[0]
     t0 = v_count + edges.shape[0]
     group_start = np.zeros(9, np.int64)
@@ -701,20 +612,17 @@ def _bucket_pairs(g, order, p0, p1, vt0, vt1, ee0, ee1) -> tuple[int, int]:
                                 if v == a or v == b or v == c or not _boxes_overlap(lo, hi, v, kb):
                                     continue
                                 reach = thickness + skin[v] + max(skin[a], skin[b], skin[c])
-                                w = _vt_speed(u, v, a, b, c)
-                                sweep = window * w
-                                if _spheres_apart(center, radius, v, kb, reach + sweep):
+                                if _spheres_apart(center, radius, v, kb, reach):
                                     continue
-                                if _vt_apart(qb, center, v, kb, a, b, c, reach + sweep):
+                                if _vt_apart(qb, center, v, kb, a, b, c, reach):
                                     continue
                                 d = _vt_distance(qb, v, a, b, c)
-                                if d - sweep >= reach:
+                                if d >= reach:
                                     continue
                                 if n_vt < vt1:
                                     vt_pairs[n_vt, 0] = v
                                     vt_pairs[n_vt, 1] = tb
                                     vt_distance[n_vt] = d
-                                    vt_speed[n_vt] = w
                                     vt_rest_close[n_vt] = _UNKNOWN
                                 n_vt += 1
                         # The edges of one against the edges of the other.
@@ -733,22 +641,17 @@ def _bucket_pairs(g, order, p0, p1, vt0, vt1, ee0, ee1) -> tuple[int, int]:
                                 if not _boxes_overlap(lo, hi, v_count + e, v_count + f):
                                     continue
                                 reach = thickness + max(skin[a0], skin[a1]) + max(skin[b0], skin[b1])
-                                w = _ee_speed(u, a0, a1, b0, b1)
-                                sweep = window * w
-                                if _spheres_apart(center, radius, v_count + e, v_count + f, reach + sweep):
+                                if _spheres_apart(center, radius, v_count + e, v_count + f, reach):
                                     continue
-                                if _ee_apart(
-                                    qb, center, v_count + e, v_count + f, a0, a1, b0, b1, reach + sweep
-                                ):
+                                if _ee_apart(qb, center, v_count + e, v_count + f, a0, a1, b0, b1, reach):
                                     continue
                                 d = _ee_distance(qb, a0, a1, b0, b1)
-                                if d - sweep >= reach:
+                                if d >= reach:
                                     continue
                                 if n_ee < ee1:
                                     ee_pairs[n_ee, 0] = min(e, f)
                                     ee_pairs[n_ee, 1] = max(e, f)
                                     ee_distance[n_ee] = d
-                                    ee_speed[n_ee] = w
                                     ee_rest_close[n_ee] = _UNKNOWN
                                 n_ee += 1
     return n_vt - vt0, n_ee - ee0
@@ -790,22 +693,20 @@ def _bucket_order(sc):
 
 
 @njit(cache=True, inline="always")
-def _pack_rows(pairs, distance, speed, rest_close, source, target, count):
+def _pack_rows(pairs, distance, rest_close, source, target, count):
     """Move rows source ... source + count - 1 of a pair buffer down to target (target <= source)."""
     for k in range(count):
         pairs[target + k, 0] = pairs[source + k, 0]
         pairs[target + k, 1] = pairs[source + k, 1]
         distance[target + k] = distance[source + k]
-        speed[target + k] = speed[source + k]
         rest_close[target + k] = rest_close[source + k]
 
 
 @njit(cache=True, parallel=True)
 def _build_lists(sc):
-    """List every vertex-triangle and edge-edge pair (sharing no vertex) whose boxes over their
-    predicted paths overlap and whose distance at sc.build_q, less its predicted drift over the
-    window, is below thickness plus the two sides' half-skins. Sets the overflow flag when a buffer
-    is too small (counts then hold the sizes needed).
+    """List every vertex-triangle and edge-edge pair (sharing no vertex) closer, at sc.build_q, than
+    thickness plus the two sides' half-skins. Sets the overflow flag when a buffer is too small
+    (counts then hold the sizes needed).
 
     Only triangles go into the hashed grid. Every vertex and every edge is owned by one triangle
     that holds it (`SelfCollisionArrays.owned`), whose box holds the item's box; so when a vertex's
@@ -868,12 +769,8 @@ def _build_lists(sc):
             need_vt = max(need_vt, (found_vt[c] * searched) // share + 1)
             need_ee = max(need_ee, (found_ee[c] * searched) // share + 1)
         if not counts[_OVERFLOW]:
-            _pack_rows(
-                sc.vt_pairs, sc.vt_distance, sc.vt_speed, sc.vt_rest_close, slot_vt[c], n_vt, found_vt[c]
-            )
-            _pack_rows(
-                sc.ee_pairs, sc.ee_distance, sc.ee_speed, sc.ee_rest_close, slot_ee[c], n_ee, found_ee[c]
-            )
+            _pack_rows(sc.vt_pairs, sc.vt_distance, sc.vt_rest_close, slot_vt[c], n_vt, found_vt[c])
+            _pack_rows(sc.ee_pairs, sc.ee_distance, sc.ee_rest_close, slot_ee[c], n_ee, found_ee[c])
         n_vt += found_vt[c]
         n_ee += found_ee[c]
     counts[_REBUILDS] += 1
@@ -888,57 +785,9 @@ def _build_lists(sc):
 @njit(cache=True)
 def _ensure_lists(q_prev, q, sc) -> bool:
     """Make the pair lists valid for the path q_prev -> q and fill sc.deviation; rebuild them when
-    the window has passed or some vertex has strayed more than its half-skin from its predicted
-    path (relative to the mean motion). Returns False when a buffer overflowed (the substep must
-    be repeated)."""
-    qb, u, dev, skin, state = sc.build_q, sc.build_u, sc.deviation, sc.skin, sc.state
-    v_count = q.shape[0]
-    age = state[_AGE]
-    if state[_FORCE_REBUILD] == 0.0 and age + 1.0 <= state[_WINDOW]:
-        if _deviations(q_prev, q, qb, u, age, dev, skin):
-            return True
-    # Rebuild at the start of the substep, predicting that every vertex goes on with its
-    # displacement of the last substep (relative to the mean), for as many substeps as keep the
-    # predicted paths short (PREDICTION_SWEEP).
-    last = sc.last_step
-    m = np.zeros(3)
-    for i in range(v_count):
-        for d in range(3):
-            m[d] += last[i, d]
-    m /= v_count
-    for i in range(v_count):
-        s = 0.0
-        for d in range(3):
-            qb[i, d] = q_prev[i, d]
-            u[i, d] = last[i, d] - m[d]
-            s += u[i, d] * u[i, d]
-        dev[i] = math.sqrt(s)  # the speed, for the window
-    fast = np.quantile(dev, 0.99)
-    smallest = sc.skin_min[0]
-    window = PREDICTION_WINDOW_MAX
-    if PREDICTION_SWEEP * smallest < window * fast:
-        window = max(PREDICTION_WINDOW_MIN, PREDICTION_SWEEP * smallest / fast)
-    # Each vertex's half-skin grows with how far it strays from its prediction in this substep.
-    skin[:] = np.inf
-    _deviations(q_prev, q, qb, u, 0.0, dev, skin)
-    for i in range(v_count):
-        skin[i] = max(smallest, SKIN_GROWTH * dev[i])
-    state[_AGE] = 0.0
-    state[_WINDOW] = window
-    state[_FORCE_REBUILD] = 0.0
-    _build_lists(sc)
-    if sc.counts[_OVERFLOW]:
-        state[_FORCE_REBUILD] = 1.0
-        return False
-    return True
-
-
-@njit(cache=True)
-def _deviations(q_prev, q, qb, u, age, dev, skin) -> bool:
-    """dev[i]: the larger distance, at the two ends of the path q_prev -> q (ages age and age + 1
-    on the predicted paths qb + age u), of vertex i from its predicted position relative to the
-    mean motion (the deviation is largest at an end: it changes linearly along the path). Returns
-    whether no vertex strays more than its half-skin."""
+    some vertex has moved more than its half-skin (relative to the mean motion) since they were
+    built. Returns False when a buffer overflowed (the substep must be repeated)."""
+    qb, dev, skin = sc.build_q, sc.deviation, sc.skin
     v_count = q.shape[0]
     mp = np.zeros(3)
     mq = np.zeros(3)
@@ -948,37 +797,42 @@ def _deviations(q_prev, q, qb, u, age, dev, skin) -> bool:
             mq[d] += q[i, d] - qb[i, d]
     mp /= v_count
     mq /= v_count
-    within = True
+    valid = sc.state[_FORCE_REBUILD] == 0.0
     for i in range(v_count):
         sp = 0.0
         sq = 0.0
         for d in range(3):
-            x = q_prev[i, d] - qb[i, d] - mp[d] - age * u[i, d]
-            y = q[i, d] - qb[i, d] - mq[d] - (age + 1.0) * u[i, d]
+            x = q_prev[i, d] - qb[i, d] - mp[d]
+            y = q[i, d] - qb[i, d] - mq[d]
             sp += x * x
             sq += y * y
         dev[i] = math.sqrt(max(sp, sq))
         if dev[i] > skin[i]:
-            within = False
-    return within
-
-
-@njit(cache=True, inline="always")
-def _vt_apart_now(sc, k, v, a, b, c, gap) -> bool:
-    """True when vertex-triangle pair k is certainly farther apart than gap on this substep's
-    path: its distance at the rebuild, less its predicted change up to this substep and the
-    deviations of its vertices from their predicted paths."""
-    dev = sc.deviation
-    drift = (sc.state[_AGE] + 1.0) * sc.vt_speed[k]
-    return sc.vt_distance[k] - drift - dev[v] - max(dev[a], dev[b], dev[c]) > gap
-
-
-@njit(cache=True, inline="always")
-def _ee_apart_now(sc, k, a0, a1, b0, b1, gap) -> bool:
-    """`_vt_apart_now` for edge-edge pair k."""
-    dev = sc.deviation
-    drift = (sc.state[_AGE] + 1.0) * sc.ee_speed[k]
-    return sc.ee_distance[k] - drift - max(dev[a0], dev[a1]) - max(dev[b0], dev[b1]) > gap
+            valid = False
+    if valid:
+        return True
+    # Rebuild about the middle of the substep's path; each vertex's half-skin grows with its own
+    # motion in this substep (relative to the mean), so the lists last a few substeps.
+    m = np.zeros(3)
+    for i in range(v_count):
+        for d in range(3):
+            m[d] += q[i, d] - q_prev[i, d]
+    m /= v_count
+    smallest = sc.skin_min[0]
+    for i in range(v_count):
+        s = 0.0
+        for d in range(3):
+            x = 0.5 * (q[i, d] - q_prev[i, d] - m[d])
+            s += x * x
+            qb[i, d] = 0.5 * (q_prev[i, d] + q[i, d])
+        dev[i] = math.sqrt(s)
+        skin[i] = max(smallest, SKIN_GROWTH * dev[i])
+    sc.state[_FORCE_REBUILD] = 0.0
+    _build_lists(sc)
+    if sc.counts[_OVERFLOW]:
+        sc.state[_FORCE_REBUILD] = 1.0
+        return False
+    return True
 
 
 # --------------------------------------------------------------------------------------------
@@ -991,9 +845,10 @@ def _activate(q_prev, q, sc) -> int:
     from the start positions. Returns (vertex-triangle entries, all entries): edge-edge entries follow
     the vertex-triangle ones and hold -1 - (index of the edge-edge pair)."""
     thickness = sc.thickness[0]
+    dev = sc.deviation
     tris, edges = sc.tri_indices, sc.edge_indices
-    vt_pairs, vt_rest_close = sc.vt_pairs, sc.vt_rest_close
-    ee_pairs, ee_rest_close = sc.ee_pairs, sc.ee_rest_close
+    vt_pairs, vt_distance, vt_rest_close = sc.vt_pairs, sc.vt_distance, sc.vt_rest_close
+    ee_pairs, ee_distance, ee_rest_close = sc.ee_pairs, sc.ee_distance, sc.ee_rest_close
     active, active_ref, active_lambda = sc.active, sc.active_ref, sc.active_lambda
     n = 0
     rest_q = sc.rest_q
@@ -1002,7 +857,7 @@ def _activate(q_prev, q, sc) -> int:
             continue
         v, t = vt_pairs[k, 0], vt_pairs[k, 1]
         a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
-        if _vt_apart_now(sc, k, v, a, b, c, thickness):
+        if vt_distance[k] - dev[v] - max(dev[a], dev[b], dev[c]) >= thickness:
             continue
         if vt_rest_close[k] == _UNKNOWN:
             vt_rest_close[k] = _vt_distance(rest_q, v, a, b, c) < thickness
@@ -1030,7 +885,7 @@ def _activate(q_prev, q, sc) -> int:
             continue
         e, f = ee_pairs[k, 0], ee_pairs[k, 1]
         a0, a1, b0, b1 = edges[e, 0], edges[e, 1], edges[f, 0], edges[f, 1]
-        if _ee_apart_now(sc, k, a0, a1, b0, b1, thickness):
+        if ee_distance[k] - max(dev[a0], dev[a1]) - max(dev[b0], dev[b1]) >= thickness:
             continue
         if ee_rest_close[k] == _UNKNOWN:
             ee_rest_close[k] = _ee_distance(rest_q, a0, a1, b0, b1) < thickness
@@ -1350,8 +1205,9 @@ def prevent_self_crossing(q_prev, q, inv_mass, touched, sc):
         return False
     thickness = sc.thickness[0]
     gap = CCD_GAP_FACTOR * thickness
+    dev = sc.deviation
     tris, edges = sc.tri_indices, sc.edge_indices
-    vt_pairs, ee_pairs = sc.vt_pairs, sc.ee_pairs
+    vt_pairs, vt_distance, ee_pairs, ee_distance = sc.vt_pairs, sc.vt_distance, sc.ee_pairs, sc.ee_distance
     n_vt, n_ee = sc.counts[_VT_COUNT], sc.counts[_EE_COUNT]
     changed, alpha = sc.failsafe_pass, sc.failsafe_step
     changed[:] = 0
@@ -1365,7 +1221,7 @@ def prevent_self_crossing(q_prev, q, inv_mass, touched, sc):
             v, t = vt_pairs[k, 0], vt_pairs[k, 1]
             a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
             if p == 1:
-                if _vt_apart_now(sc, k, v, a, b, c, gap):
+                if vt_distance[k] - dev[v] - max(dev[a], dev[b], dev[c]) > gap:
                     continue
             elif max(changed[v], changed[a], changed[b], changed[c]) != p - 1:
                 continue
@@ -1378,7 +1234,7 @@ def prevent_self_crossing(q_prev, q, inv_mass, touched, sc):
             e, f = ee_pairs[k, 0], ee_pairs[k, 1]
             a0, a1, b0, b1 = edges[e, 0], edges[e, 1], edges[f, 0], edges[f, 1]
             if p == 1:
-                if _ee_apart_now(sc, k, a0, a1, b0, b1, gap):
+                if ee_distance[k] - max(dev[a0], dev[a1]) - max(dev[b0], dev[b1]) > gap:
                     continue
             elif max(changed[a0], changed[a1], changed[b0], changed[b1]) != p - 1:
                 continue
@@ -1406,11 +1262,6 @@ def prevent_self_crossing(q_prev, q, inv_mass, touched, sc):
         for i in range(q.shape[0]):
             if changed[i] != 0:
                 sc.counts[_REVERTED] += 1
-    # The next substep is one later on the predicted paths, which a rebuild takes from this one.
-    sc.state[_AGE] += 1.0
-    for i in range(q.shape[0]):
-        for d in range(3):
-            sc.last_step[i, d] = q[i, d] - q_prev[i, d]
     return True
 
 
@@ -1532,18 +1383,14 @@ class SelfCollision:
             edge_indices=edges,
             rest_q=rest,
             build_q=rest.copy(),
-            build_u=np.zeros((v, 3)),
-            last_step=np.zeros((v, 3)),
             deviation=np.zeros(v),
             skin=np.zeros(v),
             skin_min=np.array([skin_floor(rest, tris, thickness)]),
             vt_pairs=np.zeros((capacity, 2), np.int32),
             vt_distance=np.zeros(capacity),
-            vt_speed=np.zeros(capacity),
             vt_rest_close=np.zeros(capacity, np.uint8),
             ee_pairs=np.zeros((capacity, 2), np.int32),
             ee_distance=np.zeros(capacity),
-            ee_speed=np.zeros(capacity),
             ee_rest_close=np.zeros(capacity, np.uint8),
             active=np.zeros(2 * capacity, np.int64),
             active_ref=np.zeros((2 * capacity, 3)),
@@ -1577,11 +1424,9 @@ class SelfCollision:
         self.arrays = a._replace(
             vt_pairs=np.zeros((capacity, 2), np.int32),
             vt_distance=np.zeros(capacity),
-            vt_speed=np.zeros(capacity),
             vt_rest_close=np.zeros(capacity, np.uint8),
             ee_pairs=np.zeros((capacity, 2), np.int32),
             ee_distance=np.zeros(capacity),
-            ee_speed=np.zeros(capacity),
             ee_rest_close=np.zeros(capacity, np.uint8),
             active=np.zeros(2 * capacity, np.int64),
             active_ref=np.zeros((2 * capacity, 3)),
@@ -1606,9 +1451,9 @@ class SelfCollision:
         self.arrays.state[_FORCE_REBUILD] = 1.0
 
     def search(self) -> tuple[int, int]:
-        """Search the pair lists anew at the current build positions, predicted displacements,
-        window and half-skins (the broad phase of a rebuild, growing the buffers until they fit)
-        and return the (vertex-triangle, edge-edge) pair counts. For tests and benchmarks: on the same arrays the search is the
+        """Search the pair lists anew at the current build positions and half-skins (the broad
+        phase of a rebuild, growing the buffers until they fit) and return the (vertex-triangle,
+        edge-edge) pair counts. For tests and benchmarks: on the same arrays the search is the
         same work every time; it counts as a rebuild in `stats`."""
         while True:
             _build_lists(self.arrays)
