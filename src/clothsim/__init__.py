@@ -1,5 +1,7 @@
 """clothsim: a fast, physically based cloth simulator for Python."""
 
+# First: importing kernel_cache sets Numba's cache directory, before any kernel is defined.
+from clothsim import kernel_cache  # noqa: F401
 from clothsim.materials import MATERIAL_PRESETS, Material
 from clothsim.results import Result, ResultError, load_result
 from clothsim.scene import (
