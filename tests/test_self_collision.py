@@ -27,6 +27,7 @@ from clothsim.self_collision import (
     SelfCollision,
     _ee_apart,
     _vt_apart,
+    _within_skins,
     point_triangle_closest,
     prevent_self_crossing,
     segment_segment_closest,
@@ -278,6 +279,31 @@ def test_fast_vertex_does_not_pass_through_a_triangle(proximity):
     q = _stage(sc, model, q_prev, target, proximity=proximity)
     assert q[3:, 1].min() >= CCD_GAP_FACTOR * THICKNESS * 0.999
     assert len(intersecting_pairs(q, model.tri_indices)[0]) == 0
+
+
+def test_lists_are_rebuilt_for_vertices_the_failsafe_stops_out_of_their_skins():
+    """A sheet falls 16 mm in one substep (four thicknesses) while one of its vertices hits a
+    pinned triangle 3 mm below it: the failsafe stops that vertex, which so falls behind the
+    sheet's mean motion by more than its half-skin (the lists hold only pairs whose vertices keep
+    within their skins of the mean motion). The lists are then rebuilt for the paths as they now
+    are and the failsafe tested again: afterwards every vertex is within its skin, and the stopped
+    vertex is above the pinned triangle."""
+    sheet = grid_cloth((0.2, 0.2), (10, 10), (0.5, 0.0, 0.0))
+    corner = np.array([[0.0, 0.0, 0.0], [0.03, 0.0, 0.0], [0.0, 0.0, 0.03]])
+    pinned = np.array([[-0.005, -0.003, -0.005], [0.01, -0.003, -0.005], [-0.005, -0.003, 0.01]])
+    vertices = np.concatenate([sheet.rest_q, corner, pinned])
+    n = len(sheet.rest_q)
+    faces = np.concatenate([sheet.tri_indices, [[n, n + 1, n + 2], [n + 3, n + 4, n + 5]]])
+    model = _model(vertices, faces, pinned=[n + 3, n + 4, n + 5])
+    sc = SelfCollision(model)
+    q_prev = model.particle_rest_q.copy()
+    target = q_prev.copy()
+    target[: n + 3, 1] -= 0.016
+    q = _stage(sc, model, q_prev, target, proximity=False)
+    assert q[n, 1] > -0.003 + CCD_GAP_FACTOR * THICKNESS * 0.999  # stopped above the pinned one
+    assert sc.stats["rebuilds"] == 2  # the first lists, and the ones for the stopped vertex
+    assert _within_skins(q_prev, q, sc.arrays)
+    assert len(intersecting_pairs(q, faces)[0]) == 0
 
 
 def test_fast_edge_does_not_pass_through_an_edge():

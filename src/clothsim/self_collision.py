@@ -24,13 +24,16 @@ rebuild, see Broad phase):
    rigid motion: a vertex only ever shortens its own straight step, so the start state, which is
    intersection-free, bounds what can happen); the pairs of every vertex so stopped are tested
    again until none is left, and after `FAILSAFE_MAX_PASSES` passes every free vertex stays at its
-   start. Pinned (kinematic) vertices are never moved. A shortened step ends on the chord between
-   two points outside the colliders, which can dip into a curved collider's offset surface (by
-   the chord's sagitta, tens of micrometres on the lecture's sphere): every vertex the failsafe
-   moves is projected back out of the colliders (`clothsim.contact.resolve_contact`, without
-   friction), and as that bends its path, its pairs are tested again like those of a shortened
-   vertex. So no vertex ends a substep inside a collider, whichever stage moved it last (where a
-   moving collider sweeps a vertex against the cloth, the collider wins).
+   start. A vertex stopped short falls behind the cloth's mean motion and may leave the skin within
+   which the pair lists hold all its pairs (see Broad phase): then the lists are rebuilt for the
+   paths as they now are and the failsafe runs again (`FAILSAFE_REBUILDS`). Pinned (kinematic)
+   vertices are never moved. A shortened step ends on the chord between two points outside the
+   colliders, which can dip into a curved collider's offset surface (by the chord's sagitta, tens
+   of micrometres on the lecture's sphere): every vertex the failsafe moves is projected back out
+   of the colliders (`clothsim.contact.resolve_contact`, without friction), and as that bends its
+   path, its pairs are tested again like those of a shortened vertex. So no vertex ends a substep
+   inside a collider, whichever stage moved it last (where a moving collider sweeps a vertex
+   against the cloth, the collider wins).
 
 Broad phase (Ten Minute Physics, "Spatial hashing", with boxes instead of points): the boxes of all
 vertices, edges and triangles are padded by half the thickness plus a per-vertex half-skin. Only
@@ -90,6 +93,7 @@ __all__ = [
     "CCD_SEPARATION",
     "CCD_MAX_ITERATIONS",
     "FAILSAFE_MAX_PASSES",
+    "FAILSAFE_REBUILDS",
 ]
 
 SELF_CONTACT_ITERATIONS = 2
@@ -122,6 +126,10 @@ CCD_MAX_ITERATIONS = 64
 
 FAILSAFE_MAX_PASSES = 32
 """Passes of the failsafe before every free vertex goes back to its start position."""
+
+FAILSAFE_REBUILDS = 4
+"""Rebuilds of the lists in one substep for vertices that the failsafe stopped out of their skins,
+before every free vertex goes back to its start position."""
 
 CCD_BACKOFF = 0.8
 """A pair that would come too close stops at this fraction of the time up to which it is safe."""
@@ -783,10 +791,12 @@ def _build_lists(sc):
 
 
 @njit(cache=True)
-def _ensure_lists(q_prev, q, sc) -> bool:
-    """Make the pair lists valid for the path q_prev -> q and fill sc.deviation; rebuild them when
-    some vertex has moved more than its half-skin (relative to the mean motion) since they were
-    built. Returns False when a buffer overflowed (the substep must be repeated)."""
+def _within_skins(q_prev, q, sc) -> bool:
+    """Fill sc.deviation for the paths q_prev -> q: each vertex's larger displacement from build_q
+    at the two ends, relative to the mean displacement there (a common translation, which changes
+    no distance; along the straight paths the deviation is largest at an end). Returns whether
+    every vertex keeps within its half-skin, so that the lists hold every pair that can come
+    within the thickness on these paths."""
     qb, dev, skin = sc.build_q, sc.deviation, sc.skin
     v_count = q.shape[0]
     mp = np.zeros(3)
@@ -797,7 +807,7 @@ def _ensure_lists(q_prev, q, sc) -> bool:
             mq[d] += q[i, d] - qb[i, d]
     mp /= v_count
     mq /= v_count
-    valid = sc.state[_FORCE_REBUILD] == 0.0
+    within = True
     for i in range(v_count):
         sp = 0.0
         sq = 0.0
@@ -808,8 +818,19 @@ def _ensure_lists(q_prev, q, sc) -> bool:
             sq += y * y
         dev[i] = math.sqrt(max(sp, sq))
         if dev[i] > skin[i]:
-            valid = False
-    if valid:
+            within = False
+    return within
+
+
+@njit(cache=True)
+def _ensure_lists(q_prev, q, sc) -> bool:
+    """Make the pair lists valid for the path q_prev -> q and fill sc.deviation; rebuild them when
+    some vertex has moved more than its half-skin (relative to the mean motion) since they were
+    built, or when sc.state asks for it. Returns False when a buffer overflowed (the substep must
+    be repeated)."""
+    qb, dev, skin = sc.build_q, sc.deviation, sc.skin
+    v_count = q.shape[0]
+    if _within_skins(q_prev, q, sc) and sc.state[_FORCE_REBUILD] == 0.0:
         return True
     # Rebuild about the middle of the substep's path; each vertex's half-skin grows with its own
     # motion in this substep (relative to the mean), so the lists last a few substeps.
@@ -1171,6 +1192,54 @@ def _project_out_of_colliders(q_prev, q, inv_mass, changed, pass_index, sc, stac
 
 
 @njit(cache=True)
+def _failsafe_passes(q_prev, q, inv_mass, touched, sc, stack, first) -> tuple[bool, int, bool]:
+    """Passes first, first + 1, ... of the failsafe (at most FAILSAFE_MAX_PASSES): the first
+    tests every listed pair that may come within the CCD gap on the paths q_prev -> q, each later
+    one the pairs of the vertices the pass before stopped short. Returns (whether a pass changed
+    nothing, the last pass, whether any vertex was stopped short)."""
+    gap = CCD_GAP_FACTOR * sc.thickness[0]
+    dev = sc.deviation
+    tris, edges = sc.tri_indices, sc.edge_indices
+    vt_pairs, vt_distance, ee_pairs, ee_distance = sc.vt_pairs, sc.vt_distance, sc.ee_pairs, sc.ee_distance
+    n_vt, n_ee = sc.counts[_VT_COUNT], sc.counts[_EE_COUNT]
+    changed, alpha = sc.failsafe_pass, sc.failsafe_step
+    any_change = False
+    for p in range(first, first + FAILSAFE_MAX_PASSES):
+        change = False
+        for k in range(n_vt):
+            v, t = vt_pairs[k, 0], vt_pairs[k, 1]
+            a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
+            if p == first:
+                if vt_distance[k] - dev[v] - max(dev[a], dev[b], dev[c]) > gap:
+                    continue
+            elif max(changed[v], changed[a], changed[b], changed[c]) != p - 1:
+                continue
+            safe = _pair_ccd(q_prev, q, True, v, a, b, c, gap)
+            if safe < 1.0:
+                beta = CCD_BACKOFF * safe
+                for i in (v, a, b, c):
+                    change |= _shorten(q, q_prev, inv_mass, alpha, touched, changed, i, beta, p)
+        for k in range(n_ee):
+            e, f = ee_pairs[k, 0], ee_pairs[k, 1]
+            a0, a1, b0, b1 = edges[e, 0], edges[e, 1], edges[f, 0], edges[f, 1]
+            if p == first:
+                if ee_distance[k] - max(dev[a0], dev[a1]) - max(dev[b0], dev[b1]) > gap:
+                    continue
+            elif max(changed[a0], changed[a1], changed[b0], changed[b1]) != p - 1:
+                continue
+            safe = _pair_ccd(q_prev, q, False, a0, a1, b0, b1, gap)
+            if safe < 1.0:
+                beta = CCD_BACKOFF * safe
+                for i in (a0, a1, b0, b1):
+                    change |= _shorten(q, q_prev, inv_mass, alpha, touched, changed, i, beta, p)
+        if not change:
+            return True, p, any_change
+        _project_out_of_colliders(q_prev, q, inv_mass, changed, p, sc, stack)
+        any_change = True
+    return False, first + FAILSAFE_MAX_PASSES - 1, any_change
+
+
+@njit(cache=True)
 def prevent_self_crossing(q_prev, q, inv_mass, touched, sc):
     """Continuous detection on the straight paths q_prev -> q; the free vertices of every pair that
     would come too close stop short, at CCD_BACKOFF times the time up to which the pair is safe
@@ -1180,8 +1249,12 @@ def prevent_self_crossing(q_prev, q, inv_mass, touched, sc):
     The paths stay straight (a vertex only ever shortens its own step, or is pushed out of a
     collider, and is then tested again on its new path), so a pair that passes the test on the
     final paths cannot cross; starting from an intersection-free q_prev, q is intersection-free
-    too. Must be the last change to q in a substep. A q that is not finite (a blown-up
-    simulation) is left alone, for the caller to report. Returns False when a buffer overflowed.
+    too. The lists hold every pair that can come close on paths whose ends keep within the skins;
+    a vertex stopped short falls behind the cloth's mean motion, so when that takes it out of its
+    skin, the lists are rebuilt for the paths as they now are and tested again (at most
+    FAILSAFE_REBUILDS times; then every free vertex stays at its start). Must be the last change
+    to q in a substep. A q that is not finite (a blown-up simulation) is left alone, for the caller
+    to report. Returns False when a buffer overflowed.
     """
     if sc.enabled[0] == 0:
         return True
@@ -1203,55 +1276,28 @@ def prevent_self_crossing(q_prev, q, inv_mass, touched, sc):
     sc.state[_PEAK_STEP] = max(sc.state[_PEAK_STEP], peak)
     if not _ensure_lists(q_prev, q, sc):
         return False
-    thickness = sc.thickness[0]
-    gap = CCD_GAP_FACTOR * thickness
-    dev = sc.deviation
-    tris, edges = sc.tri_indices, sc.edge_indices
-    vt_pairs, vt_distance, ee_pairs, ee_distance = sc.vt_pairs, sc.vt_distance, sc.ee_pairs, sc.ee_distance
-    n_vt, n_ee = sc.counts[_VT_COUNT], sc.counts[_EE_COUNT]
     changed, alpha = sc.failsafe_pass, sc.failsafe_step
     changed[:] = 0
     alpha[:] = 1.0
     stack = query_stack()
     any_change = False
     settled = False
-    for p in range(1, FAILSAFE_MAX_PASSES + 1):
-        change = False
-        for k in range(n_vt):
-            v, t = vt_pairs[k, 0], vt_pairs[k, 1]
-            a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
-            if p == 1:
-                if vt_distance[k] - dev[v] - max(dev[a], dev[b], dev[c]) > gap:
-                    continue
-            elif max(changed[v], changed[a], changed[b], changed[c]) != p - 1:
-                continue
-            safe = _pair_ccd(q_prev, q, True, v, a, b, c, gap)
-            if safe < 1.0:
-                beta = CCD_BACKOFF * safe
-                for i in (v, a, b, c):
-                    change |= _shorten(q, q_prev, inv_mass, alpha, touched, changed, i, beta, p)
-        for k in range(n_ee):
-            e, f = ee_pairs[k, 0], ee_pairs[k, 1]
-            a0, a1, b0, b1 = edges[e, 0], edges[e, 1], edges[f, 0], edges[f, 1]
-            if p == 1:
-                if ee_distance[k] - max(dev[a0], dev[a1]) - max(dev[b0], dev[b1]) > gap:
-                    continue
-            elif max(changed[a0], changed[a1], changed[b0], changed[b1]) != p - 1:
-                continue
-            safe = _pair_ccd(q_prev, q, False, a0, a1, b0, b1, gap)
-            if safe < 1.0:
-                beta = CCD_BACKOFF * safe
-                for i in (a0, a1, b0, b1):
-                    change |= _shorten(q, q_prev, inv_mass, alpha, touched, changed, i, beta, p)
-        if not change:
-            settled = True
+    last = 0
+    for attempt in range(FAILSAFE_REBUILDS + 1):
+        settled, last, change = _failsafe_passes(q_prev, q, inv_mass, touched, sc, stack, last + 1)
+        any_change |= change
+        if not settled or not change or _within_skins(q_prev, q, sc):
             break
-        _project_out_of_colliders(q_prev, q, inv_mass, changed, p, sc, stack)
-        any_change = True
+        if attempt == FAILSAFE_REBUILDS:
+            settled = False
+            break
+        sc.state[_FORCE_REBUILD] = 1.0
+        if not _ensure_lists(q_prev, q, sc):
+            return False
     if not settled:
         # No fixed point within the pass budget: the start state is intersection-free, use it
         # (out of the colliders at their end pose).
-        last = FAILSAFE_MAX_PASSES + 1
+        last += 1
         for i in range(q.shape[0]):
             alpha[i] = 1.0
             _shorten(q, q_prev, inv_mass, alpha, touched, changed, i, 0.0, last)
