@@ -39,22 +39,22 @@ Broad phase (Ten Minute Physics, "Spatial hashing", with boxes instead of points
 vertices, edges and triangles are padded by half the thickness plus a per-vertex half-skin. Only
 the triangles' boxes are counting-sorted into a hashed grid: every vertex and every edge is owned
 by one triangle that holds it, whose box holds the item's box, so two items whose boxes overlap
-have owners whose boxes overlap. Within each bucket, the pairs of triangles whose boxes overlap
-are taken, each pair in the one bucket that holds the lower corner of the boxes' overlap, and
-the vertices each owns are tested against the other triangle and the edges each owns against
-the other's edges (their boxes, then bounding spheres, then a separating axis through their
-centres, `_axis_apart`, then the exact distance); pairs closer than thickness plus both
-half-skins are listed. The cost is linear in the number of primitives, and the buckets are
+have owners whose boxes overlap. Within each bucket, the pairs of triangles whose boxes overlap are
+taken, each pair in the one bucket that holds the lower corner of the boxes' overlap, and the
+vertices each owns are tested against the other triangle and the edges each owns against the
+other's edges (their boxes, then bounding spheres for vertex-triangle pairs, then a separating axis
+through their centres, `_axis_apart`, then the exact distance); pairs closer than thickness plus
+both half-skins are listed. The cost is linear in the number of primitives, and the buckets are
 searched in parallel, in chunks whose lists are joined in a fixed order (the same lists on any
 number of threads). The lists are reused over substeps while no vertex has moved more than its
-half-skin relative to the cloth's mean motion since they were built (a pair's distance is
-invariant under a common translation and changes by at most the two sides' relative
-displacements, so every pair that can come within `thickness` is listed); the half-skin of a
-vertex grows with its motion, so fast motion rebuilds the lists with a longer reach instead of
-being capped. Pair lists live in preallocated buffers; when a rebuild needs more room the stage
-sets a flag, and `SelfCollision.needs_retry` grows the buffers so that the solver repeats the
-substep from the same input state, with the lists rebuilt at its start (a run that grows its
-buffers is as deterministic as any other).
+half-skin relative to the cloth's mean motion since they were built (a pair's distance is invariant
+under a common translation and changes by at most the two sides' relative displacements, so every
+pair that can come within `thickness` is listed); the half-skin of a vertex grows with its motion,
+so fast motion rebuilds the lists with a longer reach instead of being capped. Pair lists live in
+preallocated buffers; when a rebuild needs more room the stage sets a flag, and
+`SelfCollision.needs_retry` grows the buffers so that the solver repeats the substep from the same
+input state, with the lists rebuilt at its start (a run that grows its buffers is as deterministic
+as any other).
 
 Pairs that are closer than `thickness` in the cloth's rest shape (neighbours on a fine mesh) get no
 proximity response, which would fight the cloth's own elasticity; they still get continuous
@@ -194,7 +194,8 @@ class SelfCollisionArrays(NamedTuple):
         active_lambda: accumulated normal correction of each active pair [m], (2 capacity,).
         item_lo, item_hi: padded boxes [m] of vertices, edges and triangles (in that order),
             shape (V + E + T, 3), float64; item_pad: their padding [m], (V + E + T,).
-        item_center, item_radius: bounding spheres [m] of the items, (V + E + T, 3) and (V + E + T,).
+        item_center, item_radius: bounding spheres [m] of the items, (V + E + T, 3) and (V + E + T,)
+            (an edge's radius is not used, and left 0: see `_bucket_pairs`).
         cell_start: hashed grid, bucket h holds cell_entries[cell_start[h]:cell_start[h + 1]],
             shape (table + 1,), int64.
         cell_entries: rows (triangle, cell key, corner mask) of the buckets, shape (entry
@@ -412,7 +413,7 @@ def _item_box(qb, edges, tris, skin, half, lo, hi, pad, center, radius, k):
             lo[k, d] = min(qb[a, d], qb[b, d]) - pad[k]
             hi[k, d] = max(qb[a, d], qb[b, d]) + pad[k]
             center[k, d] = 0.5 * (qb[a, d] + qb[b, d])
-        radius[k] = 0.5 * math.sqrt(dot3(sub3(_row(qb, a), _row(qb, b)), sub3(_row(qb, a), _row(qb, b))))
+        radius[k] = 0.0
     else:
         t = k - v_count - e_count
         a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
@@ -633,7 +634,10 @@ def _bucket_pairs(g, order, p0, p1, vt0, vt1, ee0, ee1) -> tuple[int, int]:
                                     vt_distance[n_vt] = d
                                     vt_rest_close[n_vt] = _UNKNOWN
                                 n_vt += 1
-                        # The edges of one against the edges of the other.
+                        # The edges of one against the edges of the other. No bounding spheres: of
+                        # the edge pairs the boxes leave, they reject almost none (the lecture at
+                        # 64 x 64, frame 30: 53 of 54 thousand pass), and the search is 2-4 %
+                        # faster without them.
                         for o1 in range(3, 6):
                             e = owned[t1, o1]
                             if e < 0:
@@ -649,8 +653,6 @@ def _bucket_pairs(g, order, p0, p1, vt0, vt1, ee0, ee1) -> tuple[int, int]:
                                 if not _boxes_overlap(lo, hi, v_count + e, v_count + f):
                                     continue
                                 reach = thickness + max(skin[a0], skin[a1]) + max(skin[b0], skin[b1])
-                                if _spheres_apart(center, radius, v_count + e, v_count + f, reach):
-                                    continue
                                 if _ee_apart(qb, center, v_count + e, v_count + f, a0, a1, b0, b1, reach):
                                     continue
                                 d = _ee_distance(qb, a0, a1, b0, b1)
