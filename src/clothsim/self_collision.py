@@ -393,54 +393,52 @@ def _hash(ix, iy, iz, mask):
     return np.int64(x & np.uint64(mask))
 
 
-@njit(cache=True)
-def _item_box(qb, edges, tris, skin, half, lo, hi, pad, center, radius, k):
-    """Box and bounding sphere of item k (vertices, then edges, then triangles) at qb, padded by
-    half the thickness (half) plus the item's half-skin (the largest of its vertices'): two items'
-    boxes overlap whenever the items are closer than thickness + their half-skins."""
-    v_count, e_count = qb.shape[0], edges.shape[0]
-    if k < v_count:
-        pad[k] = half + skin[k]
-        radius[k] = 0.0
-        for d in range(3):
-            lo[k, d] = qb[k, d] - pad[k]
-            hi[k, d] = qb[k, d] + pad[k]
-            center[k, d] = qb[k, d]
-    elif k < v_count + e_count:
-        a, b = edges[k - v_count, 0], edges[k - v_count, 1]
-        pad[k] = half + max(skin[a], skin[b])
-        for d in range(3):
-            lo[k, d] = min(qb[a, d], qb[b, d]) - pad[k]
-            hi[k, d] = max(qb[a, d], qb[b, d]) + pad[k]
-            center[k, d] = 0.5 * (qb[a, d] + qb[b, d])
-        radius[k] = 0.0
-    else:
-        t = k - v_count - e_count
-        a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
-        pad[k] = half + max(skin[a], skin[b], skin[c])
-        for d in range(3):
-            lo[k, d] = min(qb[a, d], qb[b, d], qb[c, d]) - pad[k]
-            hi[k, d] = max(qb[a, d], qb[b, d], qb[c, d]) + pad[k]
-            center[k, d] = (qb[a, d] + qb[b, d] + qb[c, d]) / 3.0
-        m = _row(center, k)
-        radius[k] = math.sqrt(
-            max(
-                dot3(sub3(_row(qb, a), m), sub3(_row(qb, a), m)),
-                dot3(sub3(_row(qb, b), m), sub3(_row(qb, b), m)),
-                dot3(sub3(_row(qb, c), m), sub3(_row(qb, c), m)),
-            )
-        )
-
-
 @njit(cache=True, parallel=True)
 def _item_boxes(sc, qb):
-    """`_item_box` of every item."""
+    """Box and bounding sphere of every item (vertices, then edges, then triangles) at qb, padded by
+    half the thickness plus the item's half-skin (the largest of its vertices'): two items' boxes
+    overlap whenever the items are closer than thickness + their half-skins. An edge's radius is
+    left 0 (no test uses it). One loop per kind, with no call per item: a compiled helper taking
+    the arrays, called per item, cost about 20 ns an item in reference counting."""
     half = 0.5 * sc.thickness[0]
     skin, edges, tris = sc.skin, sc.edge_indices, sc.tri_indices
     lo, hi, pad, center, radius = sc.item_lo, sc.item_hi, sc.item_pad, sc.item_center, sc.item_radius
-    # _item_box stays a call: inlined into this loop, Numba 0.68 dropped its radius stores.
-    for k in prange(lo.shape[0]):
-        _item_box(qb, edges, tris, skin, half, lo, hi, pad, center, radius, k)
+    v_count, e_count = qb.shape[0], edges.shape[0]
+    for k in prange(v_count):
+        p = half + skin[k]
+        pad[k] = p
+        radius[k] = 0.0
+        for d in range(3):
+            lo[k, d] = qb[k, d] - p
+            hi[k, d] = qb[k, d] + p
+            center[k, d] = qb[k, d]
+    for e in prange(e_count):
+        k = v_count + e
+        a, b = edges[e, 0], edges[e, 1]
+        p = half + max(skin[a], skin[b])
+        pad[k] = p
+        radius[k] = 0.0
+        for d in range(3):
+            lo[k, d] = min(qb[a, d], qb[b, d]) - p
+            hi[k, d] = max(qb[a, d], qb[b, d]) + p
+            center[k, d] = 0.5 * (qb[a, d] + qb[b, d])
+    for t in prange(tris.shape[0]):
+        k = v_count + e_count + t
+        a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
+        p = half + max(skin[a], skin[b], skin[c])
+        pad[k] = p
+        ra = 0.0
+        rb = 0.0
+        rc = 0.0
+        for d in range(3):
+            lo[k, d] = min(qb[a, d], qb[b, d], qb[c, d]) - p
+            hi[k, d] = max(qb[a, d], qb[b, d], qb[c, d]) + p
+            m = (qb[a, d] + qb[b, d] + qb[c, d]) / 3.0
+            center[k, d] = m
+            ra += (qb[a, d] - m) * (qb[a, d] - m)
+            rb += (qb[b, d] - m) * (qb[b, d] - m)
+            rc += (qb[c, d] - m) * (qb[c, d] - m)
+        radius[k] = math.sqrt(max(ra, rb, rc))
 
 
 @njit(cache=True)
