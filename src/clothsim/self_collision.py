@@ -1191,28 +1191,6 @@ def _project_out_of_colliders(q_prev, q, inv_mass, changed, pass_index, sc, stac
                 q[i, 0], q[i, 1], q[i, 2] = y0, y1, y2
 
 
-@njit(cache=True, inline="always")
-def _stop_pair(q_prev, q, inv_mass, touched, sc, vertex_triangle, i0, i1, i2, i3, low, gap, p, first):
-    """Pass p of the failsafe on one pair (vertex i0 and triangle i1 i2 i3, or edges i0-i1 and
-    i2-i3): the first pass tests it when low, a lower bound on its distance along the paths, is
-    within gap, later passes when one of its vertices was stopped short in the pass before. Where
-    the pair would come too close, its free vertices stop short. True when a step got shorter."""
-    changed = sc.failsafe_pass
-    if p == first:
-        if low > gap:
-            return False
-    elif max(changed[i0], changed[i1], changed[i2], changed[i3]) != p - 1:
-        return False
-    safe = _pair_ccd(q_prev, q, vertex_triangle, i0, i1, i2, i3, gap)
-    if safe >= 1.0:
-        return False
-    beta = CCD_BACKOFF * safe
-    change = False
-    for i in (i0, i1, i2, i3):
-        change |= _shorten(q, q_prev, inv_mass, sc.failsafe_step, touched, changed, i, beta, p)
-    return change
-
-
 @njit(cache=True)
 def _failsafe_passes(q_prev, q, inv_mass, touched, sc, stack, first) -> tuple[bool, int, bool]:
     """Passes first, first + 1, ... of the failsafe (at most FAILSAFE_MAX_PASSES): the first
@@ -1224,20 +1202,36 @@ def _failsafe_passes(q_prev, q, inv_mass, touched, sc, stack, first) -> tuple[bo
     tris, edges = sc.tri_indices, sc.edge_indices
     vt_pairs, vt_distance, ee_pairs, ee_distance = sc.vt_pairs, sc.vt_distance, sc.ee_pairs, sc.ee_distance
     n_vt, n_ee = sc.counts[_VT_COUNT], sc.counts[_EE_COUNT]
-    changed = sc.failsafe_pass
+    changed, alpha = sc.failsafe_pass, sc.failsafe_step
     any_change = False
     for p in range(first, first + FAILSAFE_MAX_PASSES):
         change = False
         for k in range(n_vt):
             v, t = vt_pairs[k, 0], vt_pairs[k, 1]
             a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
-            low = vt_distance[k] - dev[v] - max(dev[a], dev[b], dev[c]) if p == first else 0.0
-            change |= _stop_pair(q_prev, q, inv_mass, touched, sc, True, v, a, b, c, low, gap, p, first)
+            if p == first:
+                if vt_distance[k] - dev[v] - max(dev[a], dev[b], dev[c]) > gap:
+                    continue
+            elif max(changed[v], changed[a], changed[b], changed[c]) != p - 1:
+                continue
+            safe = _pair_ccd(q_prev, q, True, v, a, b, c, gap)
+            if safe < 1.0:
+                beta = CCD_BACKOFF * safe
+                for i in (v, a, b, c):
+                    change |= _shorten(q, q_prev, inv_mass, alpha, touched, changed, i, beta, p)
         for k in range(n_ee):
             e, f = ee_pairs[k, 0], ee_pairs[k, 1]
             a0, a1, b0, b1 = edges[e, 0], edges[e, 1], edges[f, 0], edges[f, 1]
-            low = ee_distance[k] - max(dev[a0], dev[a1]) - max(dev[b0], dev[b1]) if p == first else 0.0
-            change |= _stop_pair(q_prev, q, inv_mass, touched, sc, False, a0, a1, b0, b1, low, gap, p, first)
+            if p == first:
+                if ee_distance[k] - max(dev[a0], dev[a1]) - max(dev[b0], dev[b1]) > gap:
+                    continue
+            elif max(changed[a0], changed[a1], changed[b0], changed[b1]) != p - 1:
+                continue
+            safe = _pair_ccd(q_prev, q, False, a0, a1, b0, b1, gap)
+            if safe < 1.0:
+                beta = CCD_BACKOFF * safe
+                for i in (a0, a1, b0, b1):
+                    change |= _shorten(q, q_prev, inv_mass, alpha, touched, changed, i, beta, p)
         if not change:
             return True, p, any_change
         _project_out_of_colliders(q_prev, q, inv_mass, changed, p, sc, stack)
