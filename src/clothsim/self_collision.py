@@ -1206,6 +1206,9 @@ def _failsafe_passes(q_prev, q, inv_mass, touched, sc, stack, first) -> tuple[bo
     any_change = False
     for p in range(first, first + FAILSAFE_MAX_PASSES):
         change = False
+        # The two kinds of pair are written out: a shared per-pair helper (taking the arrays and
+        # calling _pair_ccd and _shorten) kept Numba's reference counting on every call, even
+        # inlined, and made the lecture's run 3x slower (73 -> 205 ms/frame).
         for k in range(n_vt):
             v, t = vt_pairs[k, 0], vt_pairs[k, 1]
             a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
