@@ -199,8 +199,7 @@ class SelfCollisionArrays(NamedTuple):
         cell_start: hashed grid, bucket h holds cell_entries[cell_start[h]:cell_start[h + 1]],
             shape (table + 1,), int64.
         cell_entries: rows (triangle, cell key, corner mask) of the buckets, shape (entry
-            capacity, 3), int64; grouped_entries: a bucket's (triangle, cell key) sorted by corner
-            mask, (entry capacity, 2).
+            capacity, 3), int64.
         owned: the vertices (columns 0-2) and edges (3-5) that each triangle owns, each kind
             followed by -1s: every vertex and edge of the cloth is owned by the first triangle
             that holds it, shape (T, 6), int32.
@@ -239,7 +238,6 @@ class SelfCollisionArrays(NamedTuple):
     item_radius: np.ndarray
     cell_start: np.ndarray
     cell_entries: np.ndarray
-    grouped_entries: np.ndarray
     owned: np.ndarray
     failsafe_pass: np.ndarray
     failsafe_step: np.ndarray
@@ -544,7 +542,6 @@ def _grid_arrays(sc):
         sc.thickness,
         sc.skin,
         sc.cell_entries,
-        sc.grouped_entries,
         sc.item_lo,
         sc.item_hi,
         sc.cell_start,
@@ -571,13 +568,25 @@ def _bucket_pairs(g, order, p0, p1, vt0, vt1, ee0, ee1) -> tuple[int, int]:
     `_build_lists`) into rows vt0 <= k < vt1 of the vertex-triangle buffers and ee0 <= k < ee1 of
     the edge-edge ones. Returns how many pairs of each kind the buckets hold (pairs beyond a slice
     are counted, not written). g: the `_grid_arrays` tuple."""
-    qb, tris, edges, owned, thickness_, skin, ent, grouped, lo, hi, cell_start, center, radius = g[:13]
-    vt_pairs, vt_distance, vt_rest_close, ee_pairs, ee_distance, ee_rest_close = g[13:]
+    qb, tris, edges, owned, thickness_, skin, ent, lo, hi, cell_start, center, radius = g[:12]
+    vt_pairs, vt_distance, vt_rest_close, ee_pairs, ee_distance, ee_rest_close = g[12:]
     thickness = thickness_[0]
     v_count = qb.shape[0]
     t0 = v_count + edges.shape[0]
     group_start = np.zeros(9, np.int64)
     group_fill = np.zeros(8, np.int64)
+    # A bucket's entries in mask order, with their triangles' boxes (structure of arrays): the
+    # scan over the partners of a triangle reads them with unit strides and keeps the partners
+    # whose boxes overlap without a branch per partner. Measured against reading the boxes by
+    # triangle, alternated in one process on saved states of the lecture and the pile at 64 x 64:
+    # the same lists, the search 0.92-0.99x the time on one thread and 0.93-0.98x on two.
+    largest = 0
+    for p in range(p0, p1):
+        largest = max(largest, cell_start[order[p] + 1] - cell_start[order[p]])
+    tri = np.empty(largest, np.int64)
+    key = np.empty(largest, np.int64)
+    box = np.empty((6, largest))
+    partner = np.empty(largest, np.int64)
     n_vt = vt0
     n_ee = ee0
     for p in range(p0, p1):
@@ -590,23 +599,42 @@ def _bucket_pairs(g, order, p0, p1, vt0, vt1, ee0, ee1) -> tuple[int, int]:
             group_start[ent[i, 2] + 1] += 1
         for m in range(8):
             group_start[m + 1] += group_start[m]
-            group_fill[m] = first + group_start[m]
+            group_fill[m] = group_start[m]
         for i in range(first, end):
             row = group_fill[ent[i, 2]]
-            grouped[row, 0] = ent[i, 0]
-            grouped[row, 1] = ent[i, 1]
+            t = ent[i, 0]
+            tri[row] = t
+            key[row] = ent[i, 1]
+            for d in range(3):
+                box[d, row] = lo[t0 + t, d]
+                box[3 + d, row] = hi[t0 + t, d]
             group_fill[ent[i, 2]] += 1
+        x_lo, y_lo, z_lo, x_hi, y_hi, z_hi = box[0], box[1], box[2], box[3], box[4], box[5]
         for m1 in range(8):
             for m2 in range(m1, 8):
                 if m1 | m2 != 7:
                     continue
-                for i1 in range(first + group_start[m1], first + group_start[m1 + 1]):
-                    t1 = grouped[i1, 0]
-                    j0 = i1 + 1 if m1 == m2 else first + group_start[m2]
-                    for i2 in range(j0, first + group_start[m2 + 1]):
-                        t2 = grouped[i2, 0]
-                        if grouped[i2, 1] != grouped[i1, 1] or not _boxes_overlap(lo, hi, t0 + t1, t0 + t2):
-                            continue
+                for i1 in range(group_start[m1], group_start[m1 + 1]):
+                    t1 = tri[i1]
+                    k1 = key[i1]
+                    ax, ay, az = x_lo[i1], y_lo[i1], z_lo[i1]
+                    bx, by, bz = x_hi[i1], y_hi[i1], z_hi[i1]
+                    j0 = i1 + 1 if m1 == m2 else group_start[m2]
+                    found = 0
+                    for i2 in range(j0, group_start[m2 + 1]):
+                        # The same cell (not another one in the bucket) and overlapping boxes.
+                        partner[found] = i2
+                        found += (
+                            (key[i2] == k1)
+                            & (not ax > x_hi[i2])
+                            & (not ay > y_hi[i2])
+                            & (not az > z_hi[i2])
+                            & (not x_lo[i2] > bx)
+                            & (not y_lo[i2] > by)
+                            & (not z_lo[i2] > bz)
+                        )
+                    for f2 in range(found):
+                        t2 = tri[partner[f2]]
                         # The vertices each triangle owns against the other triangle.
                         for side in range(2):
                             ta, tb = (t1, t2) if side == 0 else (t2, t1)
@@ -1451,7 +1479,6 @@ class SelfCollision:
             item_radius=np.zeros(items),
             cell_start=np.zeros(_table_size(4 * len(tris)) + 1, np.int64),
             cell_entries=np.zeros((max(64, 8 * len(tris)), 3), np.int64),
-            grouped_entries=np.zeros((max(64, 8 * len(tris)), 2), np.int64),
             owned=owned_items(tris, edges, v),
             failsafe_pass=np.zeros(v, np.int32),
             failsafe_step=np.ones(v),
@@ -1464,10 +1491,7 @@ class SelfCollision:
             return False
         if a.counts[_ENTRIES] > a.cell_entries.shape[0]:
             rows = int(1.5 * a.counts[_ENTRIES]) + 64
-            a = a._replace(
-                cell_entries=np.zeros((rows, 3), np.int64),
-                grouped_entries=np.zeros((rows, 2), np.int64),
-            )
+            a = a._replace(cell_entries=np.zeros((rows, 3), np.int64))
         need = int(max(a.counts[_VT_COUNT], a.counts[_EE_COUNT]))
         capacity = max(a.vt_pairs.shape[0], int(1.5 * need) + 64)
         self.arrays = a._replace(
