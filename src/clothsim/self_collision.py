@@ -42,7 +42,7 @@ by one triangle that holds it, whose box holds the item's box, so two items whos
 have owners whose boxes overlap. Within each bucket, the pairs of triangles whose boxes overlap are
 taken, each pair in the one bucket that holds the lower corner of the boxes' overlap, and the
 vertices each owns are tested against the other triangle and the edges each owns against the
-other's edges (their boxes, then bounding spheres for vertex-triangle pairs, then a separating axis
+other's edges (their boxes, then a separating axis
 through their centres, `_axis_apart`, then the exact distance); pairs closer than thickness plus
 both half-skins are listed. The cost is linear in the number of primitives, and the buckets are
 searched in parallel, in chunks whose lists are joined in a fixed order (the same lists on any
@@ -194,8 +194,9 @@ class SelfCollisionArrays(NamedTuple):
         active_lambda: accumulated normal correction of each active pair [m], (2 capacity,).
         item_lo, item_hi: padded boxes [m] of vertices, edges and triangles (in that order),
             shape (V + E + T, 3), float64; item_pad: their padding [m], (V + E + T,).
-        item_center, item_radius: bounding spheres [m] of the items, (V + E + T, 3) and (V + E + T,)
-            (an edge's radius is not used, and left 0: see `_bucket_pairs`).
+        item_center: centres [m] of the items (a vertex, an edge's midpoint, a triangle's
+            centroid), (V + E + T, 3): the separating axes of `_vt_apart` and `_ee_apart` run
+            through them.
         cell_start: hashed grid, bucket h holds cell_entries[cell_start[h]:cell_start[h + 1]],
             shape (table + 1,), int64.
         cell_entries: rows (triangle, cell key, corner mask) of the buckets, shape (entry
@@ -235,7 +236,6 @@ class SelfCollisionArrays(NamedTuple):
     item_hi: np.ndarray
     item_pad: np.ndarray
     item_center: np.ndarray
-    item_radius: np.ndarray
     cell_start: np.ndarray
     cell_entries: np.ndarray
     owned: np.ndarray
@@ -393,19 +393,18 @@ def _hash(ix, iy, iz, mask):
 
 @njit(cache=True, parallel=True)
 def _item_boxes(sc, qb):
-    """Box and bounding sphere of every item (vertices, then edges, then triangles) at qb, padded by
+    """Box and centre of every item (vertices, then edges, then triangles) at qb, the box padded by
     half the thickness plus the item's half-skin (the largest of its vertices'): two items' boxes
-    overlap whenever the items are closer than thickness + their half-skins. An edge's radius is
-    left 0 (no test uses it). One loop per kind, with no call per item: a compiled helper taking
-    the arrays, called per item, cost about 20 ns an item in reference counting."""
+    overlap whenever the items are closer than thickness + their half-skins. One loop per kind,
+    with no call per item: a compiled helper taking the arrays, called per item, cost about 20 ns
+    an item in reference counting."""
     half = 0.5 * sc.thickness[0]
     skin, edges, tris = sc.skin, sc.edge_indices, sc.tri_indices
-    lo, hi, pad, center, radius = sc.item_lo, sc.item_hi, sc.item_pad, sc.item_center, sc.item_radius
+    lo, hi, pad, center = sc.item_lo, sc.item_hi, sc.item_pad, sc.item_center
     v_count, e_count = qb.shape[0], edges.shape[0]
     for k in prange(v_count):
         p = half + skin[k]
         pad[k] = p
-        radius[k] = 0.0
         for d in range(3):
             lo[k, d] = qb[k, d] - p
             hi[k, d] = qb[k, d] + p
@@ -415,7 +414,6 @@ def _item_boxes(sc, qb):
         a, b = edges[e, 0], edges[e, 1]
         p = half + max(skin[a], skin[b])
         pad[k] = p
-        radius[k] = 0.0
         for d in range(3):
             lo[k, d] = min(qb[a, d], qb[b, d]) - p
             hi[k, d] = max(qb[a, d], qb[b, d]) + p
@@ -425,18 +423,10 @@ def _item_boxes(sc, qb):
         a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
         p = half + max(skin[a], skin[b], skin[c])
         pad[k] = p
-        ra = 0.0
-        rb = 0.0
-        rc = 0.0
         for d in range(3):
             lo[k, d] = min(qb[a, d], qb[b, d], qb[c, d]) - p
             hi[k, d] = max(qb[a, d], qb[b, d], qb[c, d]) + p
-            m = (qb[a, d] + qb[b, d] + qb[c, d]) / 3.0
-            center[k, d] = m
-            ra += (qb[a, d] - m) * (qb[a, d] - m)
-            rb += (qb[b, d] - m) * (qb[b, d] - m)
-            rc += (qb[c, d] - m) * (qb[c, d] - m)
-        radius[k] = math.sqrt(max(ra, rb, rc))
+            center[k, d] = (qb[a, d] + qb[b, d] + qb[c, d]) / 3.0
 
 
 @njit(cache=True)
@@ -485,15 +475,6 @@ def _boxes_overlap(lo, hi, i, j) -> bool:
 
 
 @njit(cache=True, inline="always")
-def _spheres_apart(center, radius, a, b, reach) -> bool:
-    """True when the bounding spheres of items a and b are at least reach apart (then so are the
-    items): a cheap test before the exact distance."""
-    x = sub3(_row(center, a), _row(center, b))
-    gap = reach + radius[a] + radius[b]
-    return dot3(x, x) >= gap * gap
-
-
-@njit(cache=True, inline="always")
 def _axis_apart(m, extent, reach) -> bool:
     """A separating-axis test along m, the vector from one item's centre to the other's: True when
     the items' projections on m are at least reach apart, so the items are too. extent: |m| times
@@ -511,7 +492,7 @@ def _vt_apart(qb, center, v, kt, a, b, c, reach) -> bool:
     """`_axis_apart` for vertex v and triangle abc (item kt), along the axis from the triangle's
     centroid to the vertex: the triangle reaches max_k (x_k - centroid) . m towards the vertex.
     In a flat sheet the vertices and triangles next to one another (the most common pairs that the
-    boxes and bounding spheres leave) are apart along it."""
+    boxes leave) are apart along it."""
     g = _row(center, kt)
     m = sub3(_row(qb, v), g)
     extent = max(dot3(sub3(_row(qb, a), g), m), dot3(sub3(_row(qb, b), g), m), dot3(sub3(_row(qb, c), g), m))
@@ -546,7 +527,6 @@ def _grid_arrays(sc):
         sc.item_hi,
         sc.cell_start,
         sc.item_center,
-        sc.item_radius,
         sc.vt_pairs,
         sc.vt_distance,
         sc.vt_rest_close,
@@ -568,8 +548,8 @@ def _bucket_pairs(g, order, p0, p1, vt0, vt1, ee0, ee1) -> tuple[int, int]:
     `_build_lists`) into rows vt0 <= k < vt1 of the vertex-triangle buffers and ee0 <= k < ee1 of
     the edge-edge ones. Returns how many pairs of each kind the buckets hold (pairs beyond a slice
     are counted, not written). g: the `_grid_arrays` tuple."""
-    qb, tris, edges, owned, thickness_, skin, ent, lo, hi, cell_start, center, radius = g[:12]
-    vt_pairs, vt_distance, vt_rest_close, ee_pairs, ee_distance, ee_rest_close = g[12:]
+    qb, tris, edges, owned, thickness_, skin, ent, lo, hi, cell_start, center = g[:11]
+    vt_pairs, vt_distance, vt_rest_close, ee_pairs, ee_distance, ee_rest_close = g[11:]
     thickness = thickness_[0]
     v_count = qb.shape[0]
     t0 = v_count + edges.shape[0]
@@ -647,8 +627,6 @@ def _bucket_pairs(g, order, p0, p1, vt0, vt1, ee0, ee1) -> tuple[int, int]:
                                 if v == a or v == b or v == c or not _boxes_overlap(lo, hi, v, kb):
                                     continue
                                 reach = thickness + skin[v] + max(skin[a], skin[b], skin[c])
-                                if _spheres_apart(center, radius, v, kb, reach):
-                                    continue
                                 if _vt_apart(qb, center, v, kb, a, b, c, reach):
                                     continue
                                 d = _vt_distance(qb, v, a, b, c)
@@ -660,10 +638,12 @@ def _bucket_pairs(g, order, p0, p1, vt0, vt1, ee0, ee1) -> tuple[int, int]:
                                     vt_distance[n_vt] = d
                                     vt_rest_close[n_vt] = _UNKNOWN
                                 n_vt += 1
-                        # The edges of one against the edges of the other. No bounding spheres: of
-                        # the edge pairs the boxes leave, they reject almost none (the lecture at
-                        # 64 x 64, frame 30: 53 of 54 thousand pass), and the search is 2-4 %
-                        # faster without them.
+                        # The edges of one against the edges of the other. No test of bounding
+                        # spheres, for either kind of pair: of the pairs the boxes leave, they
+                        # rejected almost no edge pair (the lecture at 64 x 64, frame 30: 53 of 54
+                        # thousand pass) and a third of the vertex-triangle pairs, which the
+                        # separating axis rejects too; the search is 2-4 % faster without them
+                        # (measured for each kind).
                         for o1 in range(3, 6):
                             e = owned[t1, o1]
                             if e < 0:
@@ -1476,7 +1456,6 @@ class SelfCollision:
             item_hi=np.zeros((items, 3)),
             item_pad=np.zeros(items),
             item_center=np.zeros((items, 3)),
-            item_radius=np.zeros(items),
             cell_start=np.zeros(_table_size(4 * len(tris)) + 1, np.int64),
             cell_entries=np.zeros((max(64, 8 * len(tris)), 3), np.int64),
             owned=owned_items(tris, edges, v),
