@@ -503,7 +503,7 @@ def _vt_apart(qb, center, v, kt, a, b, c, reach) -> bool:
 def _ee_apart(qb, center, ke, kf, a0, a1, b0, b1, reach) -> bool:
     """`_axis_apart` for edges a0-a1 and b0-b1 (items ke and kf), along the axis through their
     midpoints: each reaches half its projection on it. Parallel edges side by side, the most common
-    pairs that the boxes and bounding spheres leave in a flat sheet, are apart along it."""
+    pairs that the boxes leave in a flat sheet, are apart along it."""
     m = sub3(_row(center, ke), _row(center, kf))
     extent = 0.5 * (
         abs(dot3(sub3(_row(qb, a1), _row(qb, a0)), m)) + abs(dot3(sub3(_row(qb, b1), _row(qb, b0)), m))
