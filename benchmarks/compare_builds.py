@@ -3,10 +3,10 @@
 On a shared machine two runs minutes apart can differ by more than the change being measured
 (seen on the two-core benchmark machine: the same XPBD substep at 1.2 and 1.9 ms). Here the
 revision's package is unpacked from git under another name (`clothsim_ref`), and a Simulation of
-each build steps the same scene one frame at a time in turn (which one goes first alternates), so
-both see the same load. An A/A run (a revision against itself) gave 1.002. Reported: each build's
-mean ms per frame and self-collision rebuilds, the ratio, and whether the two builds' positions
-are bitwise equal after every frame.
+each build steps the same scene one substep at a time in turn (which one goes first alternates),
+so both see the same load. Reported: each build's mean ms per frame and self-collision rebuilds,
+the ratio, and whether the two builds' positions are bitwise equal after every frame. Run the
+revision against itself first (A/A) to see the noise floor of the scene on the machine.
 
     python benchmarks/compare_builds.py HEAD~1                     # the lecture's scene, 60 frames
     python benchmarks/compare_builds.py e049009 --scene pile --frames 30 --threads 1
@@ -120,13 +120,23 @@ def main(argv=None) -> None:
     sims = list(builds.values())
     for sim in sims:  # compiles, or loads the kernel caches
         sim.step_frame()
+    if sims[0].substeps != sims[1].substeps:
+        raise SystemExit(f"the builds take {sims[0].substeps} and {sims[1].substeps} substeps per frame")
     wall = [0.0, 0.0]
     equal_frames = 0
-    for frame in range(1, args.frames):
-        for k in (0, 1) if frame % 2 else (1, 0):
-            start = time.perf_counter()
-            sims[k].step_frame()
-            wall[k] += time.perf_counter() - start
+    turn = 0
+    for _ in range(1, args.frames):
+        # Substep by substep in turn (as Simulation.step_frame steps a frame): a frame's cost can
+        # vary tenfold within a run, and finer turns share the load between the builds better.
+        for _ in range(sims[0].substeps):
+            turn += 1
+            for k in (0, 1) if turn % 2 else (1, 0):
+                start = time.perf_counter()
+                sims[k].substep()
+                wall[k] += time.perf_counter() - start
+        for sim in sims:
+            sim.frame += 1
+            sim.time = sim.frame * sim.frame_dt
         equal_frames += bool(np.array_equal(sims[0].positions, sims[1].positions))
 
     timed = args.frames - 1
