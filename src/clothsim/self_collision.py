@@ -42,19 +42,18 @@ by one triangle that holds it, whose box holds the item's box, so two items whos
 have owners whose boxes overlap. Within each bucket, the pairs of triangles whose boxes overlap are
 taken, each pair in the one bucket that holds the lower corner of the boxes' overlap, and the
 vertices each owns are tested against the other triangle and the edges each owns against the
-other's edges (their boxes, then a separating axis
-through their centres, `_axis_apart`, then the exact distance); pairs closer than thickness plus
-both half-skins are listed. The cost is linear in the number of primitives, and the buckets are
-searched in parallel, in chunks whose lists are joined in a fixed order (the same lists on any
-number of threads). The lists are reused over substeps while no vertex has moved more than its
-half-skin relative to the cloth's mean motion since they were built (a pair's distance is invariant
-under a common translation and changes by at most the two sides' relative displacements, so every
-pair that can come within `thickness` is listed); the half-skin of a vertex grows with its motion,
-so fast motion rebuilds the lists with a longer reach instead of being capped. Pair lists live in
-preallocated buffers; when a rebuild needs more room the stage sets a flag, and
-`SelfCollision.needs_retry` grows the buffers so that the solver repeats the substep from the same
-input state, with the lists rebuilt at its start (a run that grows its buffers is as deterministic
-as any other).
+other's edges (their boxes, then a separating axis through their centres, `_axis_apart`, then the
+exact distance); pairs closer than thickness plus both half-skins are listed. The cost is linear in
+the number of primitives, and the buckets are searched in parallel, in chunks whose lists are
+joined in a fixed order (the same lists on any number of threads). The lists are reused over
+substeps while no vertex has moved more than its half-skin relative to the cloth's mean motion
+since they were built (a pair's distance is invariant under a common translation and changes by at
+most the two sides' relative displacements, so every pair that can come within `thickness` is
+listed); the half-skin of a vertex grows with its motion, so fast motion rebuilds the lists with a
+longer reach instead of being capped. Pair lists live in preallocated buffers; when a rebuild needs
+more room the stage sets a flag, and `SelfCollision.needs_retry` grows the buffers so that the
+solver repeats the substep from the same input state, with the lists rebuilt at its start (a run
+that grows its buffers is as deterministic as any other).
 
 Pairs that are closer than `thickness` in the cloth's rest shape (neighbours on a fine mesh) get no
 proximity response, which would fight the cloth's own elasticity; they still get continuous

@@ -309,10 +309,9 @@ def _stencil_chunk(
         below_start = max(first, o) - first
         size = last - first
         shift = first - low
-        both_end = min(own_end, size)
-        if both_end > below_start:
-            count = both_end - below_start
-            _add_forces(sums, forces, below_start, count, shift + below_start, shift + below_start - o, 3)
+        if own_end > below_start:  # both (own_end <= size)
+            both = own_end - below_start
+            _add_forces(sums, forces, below_start, both, shift + below_start, shift + below_start - o, 3)
         if min(own_end, below_start) > 0:  # own springs only
             _add_forces(sums, forces, uint64(0), min(own_end, below_start), shift, shift, 1)
         after = max(own_end, below_start)
