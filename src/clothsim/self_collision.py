@@ -837,7 +837,7 @@ def _ensure_lists(q_prev, q, sc) -> bool:
     be repeated)."""
     qb, dev, skin = sc.build_q, sc.deviation, sc.skin
     v_count = q.shape[0]
-    if _within_skins(q_prev, q, sc) and sc.state[_FORCE_REBUILD] == 0.0:
+    if sc.state[_FORCE_REBUILD] == 0.0 and _within_skins(q_prev, q, sc):
         return True
     # Rebuild about the middle of the substep's path; each vertex's half-skin grows with its own
     # motion in this substep (relative to the mean), so the lists last a few substeps.
