@@ -1213,34 +1213,29 @@ def _failsafe_passes(q_prev, q, inv_mass, touched, sc, stack, first) -> tuple[bo
     any_change = False
     for p in range(first, first + FAILSAFE_MAX_PASSES):
         change = False
-        # The two kinds of pair are written out: a shared per-pair helper (taking the arrays and
-        # calling _pair_ccd and _shorten) kept Numba's reference counting on every call, even
-        # inlined, and made the lecture's run 3x slower (73 -> 205 ms/frame).
-        for k in range(n_vt):
-            v, t = vt_pairs[k, 0], vt_pairs[k, 1]
-            a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
+        # Both kinds of pair in one loop, the vertex-triangle pairs first: (i0, i1, i2, i3) is
+        # (vertex, triangle) or (edge, edge), and `bound` the pair's distance at the build less
+        # the deviations. (A shared per-pair helper taking the arrays instead kept Numba's
+        # reference counting on every call, even inlined: the lecture's run 3x slower.)
+        for k in range(n_vt + n_ee):
+            vertex_triangle = k < n_vt
+            if vertex_triangle:
+                i0, t = vt_pairs[k, 0], vt_pairs[k, 1]
+                i1, i2, i3 = tris[t, 0], tris[t, 1], tris[t, 2]
+                bound = vt_distance[k] - dev[i0] - max(dev[i1], dev[i2], dev[i3])
+            else:
+                e, f = ee_pairs[k - n_vt, 0], ee_pairs[k - n_vt, 1]
+                i0, i1, i2, i3 = edges[e, 0], edges[e, 1], edges[f, 0], edges[f, 1]
+                bound = ee_distance[k - n_vt] - max(dev[i0], dev[i1]) - max(dev[i2], dev[i3])
             if p == first:
-                if vt_distance[k] - dev[v] - max(dev[a], dev[b], dev[c]) > gap:
+                if bound > gap:
                     continue
-            elif max(changed[v], changed[a], changed[b], changed[c]) != p - 1:
+            elif max(changed[i0], changed[i1], changed[i2], changed[i3]) != p - 1:
                 continue
-            safe = _pair_ccd(q_prev, q, True, v, a, b, c, gap)
+            safe = _pair_ccd(q_prev, q, vertex_triangle, i0, i1, i2, i3, gap)
             if safe < 1.0:
                 beta = CCD_BACKOFF * safe
-                for i in (v, a, b, c):
-                    change |= _shorten(q, q_prev, inv_mass, alpha, touched, changed, i, beta, p)
-        for k in range(n_ee):
-            e, f = ee_pairs[k, 0], ee_pairs[k, 1]
-            a0, a1, b0, b1 = edges[e, 0], edges[e, 1], edges[f, 0], edges[f, 1]
-            if p == first:
-                if ee_distance[k] - max(dev[a0], dev[a1]) - max(dev[b0], dev[b1]) > gap:
-                    continue
-            elif max(changed[a0], changed[a1], changed[b0], changed[b1]) != p - 1:
-                continue
-            safe = _pair_ccd(q_prev, q, False, a0, a1, b0, b1, gap)
-            if safe < 1.0:
-                beta = CCD_BACKOFF * safe
-                for i in (a0, a1, b0, b1):
+                for i in (i0, i1, i2, i3):
                     change |= _shorten(q, q_prev, inv_mass, alpha, touched, changed, i, beta, p)
         if not change:
             return True, p, any_change
