@@ -48,12 +48,15 @@ def unpack_revision(revision: str) -> Path:
     `clothsim` in its sources renamed (imports, resource lookups, the cache directory) so that
     both packages can be imported side by side. Unpacked once per commit: the files keep their
     times, so Numba's cache of their kernels stays valid."""
-    commit = subprocess.run(
-        ["git", "-C", str(ROOT), "rev-parse", "--verify", revision + "^{commit}"],
-        check=True,
+    found = subprocess.run(
+        ["git", "-C", str(ROOT), "rev-parse", "--verify", "--quiet", revision + "^{commit}"],
         capture_output=True,
         text=True,
-    ).stdout.strip()
+    )
+    if found.returncode != 0:
+        print(f"compare_builds: revision {revision!r} is not a commit of {ROOT}", file=sys.stderr)
+        raise SystemExit(2)
+    commit = found.stdout.strip()
     base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
     folder = base / REF_NAME / "sources" / commit
     if (folder / REF_NAME / "__init__.py").exists():
@@ -113,10 +116,14 @@ def main(argv=None) -> None:
     sys.path.insert(0, str(unpack_revision(args.revision)))
     ref = __import__(REF_NAME)
     __import__(REF_NAME + ".cli")
-    builds = {
-        "working tree": clothsim.Simulation(scene_for(clothsim, args.scene, args.resolution)),
-        args.revision: ref.Simulation(scene_for(ref, args.scene, args.resolution)),
-    }
+    try:
+        builds = {
+            "working tree": clothsim.Simulation(scene_for(clothsim, args.scene, args.resolution)),
+            args.revision: ref.Simulation(scene_for(ref, args.scene, args.resolution)),
+        }
+    except (clothsim.SceneError, ref.SceneError) as exc:  # each build reads the scene itself
+        print(f"compare_builds: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
     sims = list(builds.values())
     for sim in sims:  # compiles, or loads the kernel caches
         sim.step_frame()
