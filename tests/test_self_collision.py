@@ -25,6 +25,7 @@ from clothsim.self_collision import (
     SKIN_GAP_FRACTION,
     SKIN_MIN_FACTOR,
     SelfCollision,
+    _build_lists,
     _ee_apart,
     _vt_apart,
     _within_skins,
@@ -281,13 +282,13 @@ def test_fast_vertex_does_not_pass_through_a_triangle(proximity):
     assert len(intersecting_pairs(q, model.tri_indices)[0]) == 0
 
 
-def test_lists_are_rebuilt_for_vertices_the_failsafe_stops_out_of_their_skins():
+def test_lists_are_updated_for_vertices_the_failsafe_stops_out_of_their_skins():
     """A sheet falls 16 mm in one substep (four thicknesses) while one of its vertices hits a
     pinned triangle 3 mm below it: the failsafe stops that vertex, which so falls behind the
     sheet's mean motion by more than its half-skin (the lists hold only pairs whose vertices keep
-    within their skins of the mean motion). The lists are then rebuilt for the paths as they now
-    are and the failsafe tested again: afterwards every vertex is within its skin, and the stopped
-    vertex is above the pinned triangle."""
+    within their skins of the mean motion). The lists are then refreshed for that vertex (its
+    pairs searched anew for the path as it now is) and the failsafe tested again: afterwards
+    every vertex is within its skin, and the stopped vertex is above the pinned triangle."""
     sheet = grid_cloth((0.2, 0.2), (10, 10), (0.5, 0.0, 0.0))
     corner = np.array([[0.0, 0.0, 0.0], [0.03, 0.0, 0.0], [0.0, 0.0, 0.03]])
     pinned = np.array([[-0.005, -0.003, -0.005], [0.01, -0.003, -0.005], [-0.005, -0.003, 0.01]])
@@ -301,7 +302,8 @@ def test_lists_are_rebuilt_for_vertices_the_failsafe_stops_out_of_their_skins():
     target[: n + 3, 1] -= 0.016
     q = _stage(sc, model, q_prev, target, proximity=False)
     assert q[n, 1] > -0.003 + CCD_GAP_FACTOR * THICKNESS * 0.999  # stopped above the pinned one
-    assert sc.stats["rebuilds"] == 2  # the first lists, and the ones for the stopped vertex
+    assert sc.stats["rebuilds"] == 1  # the first lists ...
+    assert sc.stats["refreshes"] == 1  # ... and the update for the stopped vertex
     assert _within_skins(q_prev, q, sc.arrays)
     assert len(intersecting_pairs(q, faces)[0]) == 0
 
@@ -461,10 +463,35 @@ def _close_pairs(q, tris, edges, reach):
     return vt, ee
 
 
+def _searched_anew(a):
+    """The (vertex-triangle, edge-edge) pair sets that a rebuild's search finds at the build
+    positions and half-skins of arrays a, searched on a copy with room enough."""
+    room = 8 * a.vt_pairs.shape[0]
+    b = a._replace(
+        **{f: getattr(a, f).copy() for f in a._fields if isinstance(getattr(a, f), np.ndarray)},
+    )._replace(
+        vt_pairs=np.zeros((room, 2), np.int32),
+        vt_distance=np.zeros(room),
+        vt_rest_close=np.zeros(room, np.uint8),
+        ee_pairs=np.zeros((room, 2), np.int32),
+        ee_distance=np.zeros(room),
+        ee_rest_close=np.zeros(room, np.uint8),
+        cell_entries=np.zeros((4 * a.cell_entries.shape[0], 3), np.int64),
+    )
+    _build_lists(b)
+    assert not b.counts[3]  # no overflow
+    return {tuple(p) for p in b.vt_pairs[: b.counts[0]].tolist()}, {
+        tuple(p) for p in b.ee_pairs[: b.counts[1]].tolist()
+    }
+
+
 def test_lists_hold_every_touching_pair_at_every_substep(tmp_path):
-    """The pair lists, reused over substeps while no vertex has left its skin, hold every pair
-    closer than the thickness at the end of every substep of the pile (brute force), while the
-    cloth falls, lands and folds; and they are reused (far fewer rebuilds than substeps)."""
+    """The pair lists, reused over substeps while no vertex has left its skin and refreshed for the
+    vertices that have, hold at the end of every substep of the pile, while the cloth falls, lands
+    and folds:
+    - every pair closer than the thickness (brute force);
+    - every pair that a rebuild would list at the same build positions and half-skins, each once.
+    They are reused (far fewer rebuilds than substeps), and mostly refreshed instead of rebuilt."""
     sim = clothsim.Simulation(_pile(tmp_path, n=12, duration=1.0))
     sc = sim.solver.self_collision
     tris, edges = sc.arrays.tri_indices, sc.arrays.edge_indices
@@ -473,12 +500,16 @@ def test_lists_hold_every_touching_pair_at_every_substep(tmp_path):
         sim.substep()
         a = sc.arrays
         vt, ee = _close_pairs(sim.state.particle_q.astype(np.float64), tris, edges, THICKNESS)
-        listed_vt = {(int(v), int(t)) for v, t in a.vt_pairs[: a.counts[0]]}
-        listed_ee = {(int(e), int(f)) for e, f in a.ee_pairs[: a.counts[1]]}
-        assert vt <= listed_vt and ee <= listed_ee
+        listed_vt = [tuple(p) for p in a.vt_pairs[: a.counts[0]].tolist()]
+        listed_ee = [tuple(p) for p in a.ee_pairs[: a.counts[1]].tolist()]
+        assert len(set(listed_vt)) == len(listed_vt) and len(set(listed_ee)) == len(listed_ee)
+        assert vt <= set(listed_vt) and ee <= set(listed_ee)
+        full_vt, full_ee = _searched_anew(a)
+        assert full_vt <= set(listed_vt) and full_ee <= set(listed_ee)
         touching += len(vt) + len(ee)
     assert touching > 1000  # layers did touch
     assert sc.stats["rebuilds"] < 0.5 * sim.frame_count * sim.substeps
+    assert sc.stats["refreshes"] > sc.stats["rebuilds"]
 
 
 def test_pile_without_self_collision_passes_through_itself(tmp_path):

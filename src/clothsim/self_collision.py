@@ -50,7 +50,11 @@ substeps while no vertex has moved more than its half-skin relative to the cloth
 since they were built (a pair's distance is invariant under a common translation and changes by at
 most the two sides' relative displacements, so every pair that can come within `thickness` is
 listed); the half-skin of a vertex grows with its motion, so fast motion rebuilds the lists with a
-longer reach instead of being capped. Pair lists live in preallocated buffers; when a rebuild needs
+longer reach instead of being capped. When only a few vertices have left their skins, the lists are
+refreshed instead (`_refresh_lists`): those vertices get new build positions and half-skins, and
+their pairs are dropped and searched anew in the last rebuild's grid; the other pairs keep theirs,
+so the lists again hold every pair within reach. On the lecture's scene at 64 x 64 this replaced
+half of the rebuilds (430 -> 211) by refreshes, each a few per cent of a rebuild's cost. Pair lists live in preallocated buffers; when a rebuild needs
 more room the stage sets a flag, and `SelfCollision.needs_retry` grows the buffers so that the
 solver repeats the substep from the same input state, with the lists rebuilt at its start (a run
 that grows its buffers is as deterministic as any other).
@@ -93,6 +97,9 @@ __all__ = [
     "CCD_MAX_ITERATIONS",
     "FAILSAFE_MAX_PASSES",
     "FAILSAFE_REBUILDS",
+    "REFRESH_MAX_VERTICES",
+    "REFRESH_MOVED_FRACTION",
+    "REFRESH_ROUNDS",
 ]
 
 SELF_CONTACT_ITERATIONS = 2
@@ -127,8 +134,21 @@ FAILSAFE_MAX_PASSES = 32
 """Passes of the failsafe before every free vertex goes back to its start position."""
 
 FAILSAFE_REBUILDS = 4
-"""Rebuilds of the lists in one substep for vertices that the failsafe stopped out of their skins,
+"""Updates of the lists in one substep for vertices that the failsafe stopped out of their skins,
 before every free vertex goes back to its start position."""
+
+REFRESH_MAX_VERTICES = 64
+"""When at most this many vertices have left their skins, only their pairs are searched anew
+(`_refresh_lists`); more rebuild the lists."""
+
+REFRESH_MOVED_FRACTION = 0.25
+"""The lists are rebuilt, not refreshed, when a refresh would leave more than this fraction of the
+triangles (at least 64) away from the boxes the grid holds them by: every refresh's search tests
+each of those triangles."""
+
+REFRESH_ROUNDS = 2
+"""Refreshes in a row for one list update before it rebuilds instead (a refresh shifts the mean
+motion a little, which can take another vertex out of its skin)."""
 
 CCD_BACKOFF = 0.8
 """A pair that would come too close stops at this fraction of the time up to which it is safe."""
@@ -152,13 +172,26 @@ _TINY = 1e-30
 """Squared lengths [m^2] below this count as zero (guards every division by a length)."""
 
 # Indices into SelfCollisionArrays.counts.
-_VT_COUNT, _EE_COUNT, _ENTRIES, _OVERFLOW, _REBUILDS, _REVERTED, _FAILSAFE, _ALL_REVERTED, _CONTACTS = range(
-    9
-)
-_COUNTS_SIZE = 9
+(
+    _VT_COUNT,
+    _EE_COUNT,
+    _ENTRIES,
+    _OVERFLOW,
+    _REBUILDS,
+    _REVERTED,
+    _FAILSAFE,
+    _ALL_REVERTED,
+    _CONTACTS,
+    _REFRESHES,
+    _MOVED,
+    _REFRESHED_VERTICES,
+) = range(12)
+_COUNTS_SIZE = 12
 # Indices into SelfCollisionArrays.state.
-_FORCE_REBUILD, _PEAK_STEP = 0, 1
-_STATE_SIZE = 2
+_FORCE_REBUILD, _PEAK_STEP, _INV_CELL = 0, 1, 2
+_STATE_SIZE = 3
+# Bits of SelfCollisionArrays.item_flags.
+_REFRESHED, _MOVED_BOX, _SEEN, _TAKEN = 1, 2, 4, 8
 
 
 class SelfCollisionArrays(NamedTuple):
@@ -168,14 +201,16 @@ class SelfCollisionArrays(NamedTuple):
         enabled: 1 to handle self-collision, 0 to skip both stages, shape (1,), int64.
         thickness: collision thickness [m], shape (1,), float64.
         friction: cloth-on-cloth Coulomb coefficient, shape (1,), float64.
-        state: a force-rebuild flag and the longest step [m] of a free vertex that the failsafe was
-            given since `SelfCollision.take_peak_step` (before it shortened any), shape (2,), float64.
+        state: a force-rebuild flag, the longest step [m] of a free vertex that the failsafe was
+            given since `SelfCollision.take_peak_step` (before it shortened any) and the inverse
+            cell size [1/m] of the grid, shape (3,), float64.
         colliders: the scene's colliders (`clothsim.colliders.ColliderArrays`, posed in place for
             every substep): the failsafe projects the vertices it moves out of them.
         contact_thickness: the cloth's collision thickness against colliders [m], shape (1,).
-        counts: listed vertex-triangle and edge-edge pairs, grid entries, overflow flag and
+        counts: listed vertex-triangle and edge-edge pairs, grid entries, overflow flag,
             statistics (rebuilds, vertices the failsafe stopped short, failsafe events, all
-            reverted, contact corrections), shape (9,), int64.
+            reverted, contact corrections, refreshes, vertices refreshed) and the number of
+            moved_tris, shape (12,), int64.
         tri_indices: triangles, shape (T, 3), int32.
         edge_indices: unique edges, shape (E, 2), int32.
         rest_q: rest positions [m], shape (V, 3), float64.
@@ -206,6 +241,17 @@ class SelfCollisionArrays(NamedTuple):
         failsafe_pass: pass in which the failsafe last shortened each vertex's step (0 = not),
             shape (V,), int32.
         failsafe_step: fraction of its step each vertex keeps, shape (V,), float64.
+        vertex_items_start, vertex_items: the edges and triangles that hold each vertex, as item
+            indices (V + edge, V + E + triangle): vertex i's are
+            vertex_items[vertex_items_start[i]:vertex_items_start[i + 1]], shapes (V + 1,) int64
+            and (2 E + 3 T,) int32.
+        item_flags: per item, bit 1 while a refresh searches its pairs, bit 2 (triangles) while
+            its box differs from the one the grid holds it by, bits 4 and 8 scratch of a refresh,
+            (V + E + T,) uint8.
+        refresh_items: scratch for the items of a refresh, (V + E + T,) int64.
+        moved_tris: the triangles with bit 2 set (counts holds how many), the capacity decides
+            when a refresh rebuilds instead, int64.
+        near_tris: scratch for the triangles near an item, (T,) int64.
     """
 
     enabled: np.ndarray
@@ -240,6 +286,12 @@ class SelfCollisionArrays(NamedTuple):
     owned: np.ndarray
     failsafe_pass: np.ndarray
     failsafe_step: np.ndarray
+    vertex_items_start: np.ndarray
+    vertex_items: np.ndarray
+    item_flags: np.ndarray
+    refresh_items: np.ndarray
+    moved_tris: np.ndarray
+    near_tris: np.ndarray
 
 
 # --------------------------------------------------------------------------------------------
@@ -390,42 +442,53 @@ def _hash(ix, iy, iz, mask):
     return np.int64(x & np.uint64(mask))
 
 
+@njit(cache=True)
+def _set_boxes(qb, skin, half, edges, tris, lo, hi, pad, center, items, first, end):
+    """Box and centre at qb of each item items[first:end] (vertex k < V, edge V + e, triangle
+    V + E + t), the box padded by half plus the item's half-skin (the largest of its vertices'):
+    with half = thickness / 2, two items' boxes overlap whenever the items are closer than
+    thickness + their half-skins. A loop over the items with no call per item: a compiled helper
+    taking the arrays, called per item, cost about 20 ns an item in reference counting."""
+    v_count = qb.shape[0]
+    t0 = v_count + edges.shape[0]
+    for r in range(first, end):
+        k = items[r]
+        if k < v_count:
+            i0 = i1 = i2 = k
+        elif k < t0:
+            i0, i1 = edges[k - v_count, 0], edges[k - v_count, 1]
+            i2 = i1
+        else:
+            i0, i1, i2 = tris[k - t0, 0], tris[k - t0, 1], tris[k - t0, 2]
+        p = half + max(skin[i0], skin[i1], skin[i2])
+        pad[k] = p
+        for d in range(3):
+            x0, x1, x2 = qb[i0, d], qb[i1, d], qb[i2, d]
+            lo[k, d] = min(x0, x1, x2) - p
+            hi[k, d] = max(x0, x1, x2) + p
+            if k < v_count:
+                center[k, d] = x0
+            elif k < t0:
+                center[k, d] = 0.5 * (x0 + x1)
+            else:
+                center[k, d] = (x0 + x1 + x2) / 3.0
+
+
+_BOX_CHUNKS = 16
+"""`_item_boxes` sets the boxes in this many parallel chunks of items."""
+
+
 @njit(cache=True, parallel=True)
 def _item_boxes(sc, qb):
-    """Box and centre of every item (vertices, then edges, then triangles) at qb, the box padded by
-    half the thickness plus the item's half-skin (the largest of its vertices'): two items' boxes
-    overlap whenever the items are closer than thickness + their half-skins. One loop per kind,
-    with no call per item: a compiled helper taking the arrays, called per item, cost about 20 ns
-    an item in reference counting."""
+    """`_set_boxes` for every item (vertices, then edges, then triangles) at qb."""
     half = 0.5 * sc.thickness[0]
+    items = np.arange(sc.item_lo.shape[0])
+    n = items.shape[0]
     skin, edges, tris = sc.skin, sc.edge_indices, sc.tri_indices
     lo, hi, pad, center = sc.item_lo, sc.item_hi, sc.item_pad, sc.item_center
-    v_count, e_count = qb.shape[0], edges.shape[0]
-    for k in prange(v_count):
-        p = half + skin[k]
-        pad[k] = p
-        for d in range(3):
-            lo[k, d] = qb[k, d] - p
-            hi[k, d] = qb[k, d] + p
-            center[k, d] = qb[k, d]
-    for e in prange(e_count):
-        k = v_count + e
-        a, b = edges[e, 0], edges[e, 1]
-        p = half + max(skin[a], skin[b])
-        pad[k] = p
-        for d in range(3):
-            lo[k, d] = min(qb[a, d], qb[b, d]) - p
-            hi[k, d] = max(qb[a, d], qb[b, d]) + p
-            center[k, d] = 0.5 * (qb[a, d] + qb[b, d])
-    for t in prange(tris.shape[0]):
-        k = v_count + e_count + t
-        a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
-        p = half + max(skin[a], skin[b], skin[c])
-        pad[k] = p
-        for d in range(3):
-            lo[k, d] = min(qb[a, d], qb[b, d], qb[c, d]) - p
-            hi[k, d] = max(qb[a, d], qb[b, d], qb[c, d]) + p
-            center[k, d] = (qb[a, d] + qb[b, d] + qb[c, d]) / 3.0
+    for c in prange(_BOX_CHUNKS):
+        first, end = c * n // _BOX_CHUNKS, (c + 1) * n // _BOX_CHUNKS
+        _set_boxes(qb, skin, half, edges, tris, lo, hi, pad, center, items, first, end)
 
 
 @njit(cache=True)
@@ -741,6 +804,11 @@ def _build_lists(sc):
         length += math.sqrt(dot3(d, d))
     cell = _CELL_FACTOR * (length / max(e_count, 1) + 2.0 * np.median(sc.item_pad[:v_count]))
     inv = 1.0 / cell
+    sc.state[_INV_CELL] = inv
+    t0 = v_count + e_count
+    for m in range(counts[_MOVED]):  # the grid holds every triangle by its box again
+        sc.item_flags[t0 + sc.moved_tris[m]] &= ~_MOVED_BOX
+    counts[_MOVED] = 0
     sc.cell_start[:] = 0
     total = _grid_pass(sc, inv, False)
     counts[_ENTRIES] = total
@@ -830,15 +898,365 @@ def _within_skins(q_prev, q, sc) -> bool:
 
 
 @njit(cache=True)
-def _ensure_lists(q_prev, q, sc) -> bool:
-    """Make the pair lists valid for the path q_prev -> q and fill sc.deviation; rebuild them when
-    some vertex has moved more than its half-skin (relative to the mean motion) since they were
-    built, or when sc.state asks for it. Returns False when a buffer overflowed (the substep must
-    be repeated)."""
-    qb, dev, skin = sc.build_q, sc.deviation, sc.skin
+def _near_triangles(sc, box, moved_box, near) -> int:
+    """The triangles whose boxes overlap box (lo x, y, z, hi x, y, z), into near; returns how
+    many. Those that the grid holds by their current boxes are taken from the buckets of the cells
+    that the box overlaps, the moved ones (`moved_tris`, their boxes in moved_box: rows lo x, y,
+    z, hi x, y, z) are each tested."""
+    lo, hi, flags = sc.item_lo, sc.item_hi, sc.item_flags
+    cell_start, ent = sc.cell_start, sc.cell_entries
+    t0 = sc.build_q.shape[0] + sc.edge_indices.shape[0]
+    inv = sc.state[_INV_CELL]
+    mask = cell_start.shape[0] - 2
+    n = 0
+    for ix in range(math.floor(box[0] * inv), math.floor(box[3] * inv) + 1):
+        for iy in range(math.floor(box[1] * inv), math.floor(box[4] * inv) + 1):
+            for iz in range(math.floor(box[2] * inv), math.floor(box[5] * inv) + 1):
+                key = _cell_key(ix, iy, iz)
+                h = _hash(ix, iy, iz, mask)
+                for r in range(cell_start[h], cell_start[h + 1]):
+                    t = ent[r, 0]
+                    if ent[r, 1] != key or flags[t0 + t] & (_MOVED_BOX | _SEEN):
+                        continue
+                    if _box_overlaps(lo, hi, t0 + t, box):
+                        flags[t0 + t] |= _SEEN
+                        near[n] = t
+                        n += 1
+    for r in range(n):
+        flags[t0 + near[r]] &= ~_SEEN
+    moved = sc.moved_tris
+    x_lo, y_lo, z_lo, x_hi, y_hi, z_hi = (
+        moved_box[0],
+        moved_box[1],
+        moved_box[2],
+        moved_box[3],
+        moved_box[4],
+        moved_box[5],
+    )
+    for m in range(sc.counts[_MOVED]):
+        near[n] = moved[m]
+        n += (
+            (not x_lo[m] > box[3])
+            & (not y_lo[m] > box[4])
+            & (not z_lo[m] > box[5])
+            & (not box[0] > x_hi[m])
+            & (not box[1] > y_hi[m])
+            & (not box[2] > z_hi[m])
+        )
+    return n
+
+
+@njit(cache=True, inline="always")
+def _box_overlaps(lo, hi, k, box) -> bool:
+    """Whether item k's box overlaps box (lo x, y, z, hi x, y, z)."""
+    return not (
+        lo[k, 0] > box[3]
+        or lo[k, 1] > box[4]
+        or lo[k, 2] > box[5]
+        or box[0] > hi[k, 0]
+        or box[1] > hi[k, 1]
+        or box[2] > hi[k, 2]
+    )
+
+
+@njit(cache=True)
+def _refresh_lists(q_prev, q, sc) -> bool:
+    """Update the pair lists for the vertices that have left their skins (sc.deviation filled):
+    each gets a new build position (at the middle of the substep's path, less the mean motion
+    since the build, like every vertex at a rebuild) and half-skin, every listed pair it belongs
+    to is dropped, and its pairs are searched anew around the boxes of the vertex and of the edges
+    and triangles that hold it. The other pairs keep their build positions and half-skins, so the
+    lists again hold every pair within reach (thickness plus the two sides' half-skins) at the
+    build positions. The grid is the last rebuild's: the triangles whose boxes have changed since
+    are kept apart in `moved_tris` and tested one by one.
+
+    Returns False, leaving the lists to be rebuilt, when more than REFRESH_MAX_VERTICES vertices
+    are out, when moved_tris would overflow or when a pair buffer is full."""
+    qb, dev, skin, flags, items = sc.build_q, sc.deviation, sc.skin, sc.item_flags, sc.refresh_items
+    tris, edges, counts = sc.tri_indices, sc.edge_indices, sc.counts
     v_count = q.shape[0]
+    t0 = v_count + edges.shape[0]
+    # The vertices out of their skins, then the edges and triangles that hold them, once each.
+    n_v = 0
+    for i in range(v_count):
+        if dev[i] > skin[i]:
+            if n_v == REFRESH_MAX_VERTICES:
+                return False
+            items[n_v] = i
+            n_v += 1
+    n = n_v
+    new_moved = 0
+    for r in range(n_v):
+        flags[items[r]] |= _REFRESHED
+    for r in range(n_v):
+        i = items[r]
+        for s in range(sc.vertex_items_start[i], sc.vertex_items_start[i + 1]):
+            k = sc.vertex_items[s]
+            if not flags[k] & _REFRESHED:
+                flags[k] |= _REFRESHED
+                items[n] = k
+                n += 1
+                if k >= t0 and not flags[k] & _MOVED_BOX:
+                    new_moved += 1
+    ok = counts[_MOVED] + new_moved <= sc.moved_tris.shape[0]
+    if ok:
+        for r in range(n_v, n):
+            k = items[r]
+            if k >= t0 and not flags[k] & _MOVED_BOX:
+                flags[k] |= _MOVED_BOX
+                sc.moved_tris[counts[_MOVED]] = k - t0
+                counts[_MOVED] += 1
+        # New build positions and half-skins, as a rebuild sets them, and the items' boxes.
+        mid = np.zeros(3)
+        step = np.zeros(3)
+        for i in range(v_count):
+            for d in range(3):
+                mid[d] += 0.5 * (q_prev[i, d] + q[i, d]) - qb[i, d]
+                step[d] += q[i, d] - q_prev[i, d]
+        mid /= v_count
+        step /= v_count
+        smallest = sc.skin_min[0]
+        for r in range(n_v):
+            i = items[r]
+            s2 = 0.0
+            for d in range(3):
+                x = 0.5 * (q[i, d] - q_prev[i, d] - step[d])
+                s2 += x * x
+                qb[i, d] = 0.5 * (q_prev[i, d] + q[i, d]) - mid[d]
+            skin[i] = max(smallest, SKIN_GROWTH * math.sqrt(s2))
+        _set_boxes(
+            qb,
+            skin,
+            0.5 * sc.thickness[0],
+            edges,
+            tris,
+            sc.item_lo,
+            sc.item_hi,
+            sc.item_pad,
+            sc.item_center,
+            items,
+            0,
+            n,
+        )
+        ok = _search_refreshed(sc, n_v, n)
+    for r in range(n):
+        flags[items[r]] &= ~_REFRESHED
+    if ok:
+        counts[_REFRESHES] += 1
+        counts[_REFRESHED_VERTICES] += n_v
+    return ok
+
+
+@njit(cache=True)
+def _search_refreshed(sc, n_v, n) -> bool:
+    """The search of `_refresh_lists` for its items sc.refresh_items[:n] (flagged _REFRESHED), the
+    vertices first (n_v of them): drop the listed pairs that hold one of them, then list them anew,
+    one vertex at a time with the edges and triangles that hold it and that no vertex before it
+    took, against the triangles near their boxes: the vertex against the triangles, each edge
+    against the edges that the triangles own, each triangle against the vertices they own. A pair
+    of two refreshed items is listed from its vertex, or from its lower edge. Returns False when a
+    pair buffer is full."""
+    qb, skin, flags, center = sc.build_q, sc.skin, sc.item_flags, sc.item_center
+    lo, hi, items = sc.item_lo, sc.item_hi, sc.refresh_items
+    tris, edges, owned, counts = sc.tri_indices, sc.edge_indices, sc.owned, sc.counts
+    vt_pairs, vt_distance, vt_rest_close = sc.vt_pairs, sc.vt_distance, sc.vt_rest_close
+    ee_pairs, ee_distance, ee_rest_close = sc.ee_pairs, sc.ee_distance, sc.ee_rest_close
+    start, held = sc.vertex_items_start, sc.vertex_items
+    thickness = sc.thickness[0]
+    v_count = qb.shape[0]
+    t0 = v_count + edges.shape[0]
+    n_vt = 0
+    for k in range(counts[_VT_COUNT]):
+        if flags[vt_pairs[k, 0]] & _REFRESHED or flags[t0 + vt_pairs[k, 1]] & _REFRESHED:
+            continue
+        vt_pairs[n_vt, 0], vt_pairs[n_vt, 1] = vt_pairs[k, 0], vt_pairs[k, 1]
+        vt_distance[n_vt], vt_rest_close[n_vt] = vt_distance[k], vt_rest_close[k]
+        n_vt += 1
+    n_ee = 0
+    for k in range(counts[_EE_COUNT]):
+        if flags[v_count + ee_pairs[k, 0]] & _REFRESHED or flags[v_count + ee_pairs[k, 1]] & _REFRESHED:
+            continue
+        ee_pairs[n_ee, 0], ee_pairs[n_ee, 1] = ee_pairs[k, 0], ee_pairs[k, 1]
+        ee_distance[n_ee], ee_rest_close[n_ee] = ee_distance[k], ee_rest_close[k]
+        n_ee += 1
+    near = sc.near_tris
+    moved_box = np.empty((6, counts[_MOVED]))
+    for m in range(counts[_MOVED]):
+        for d in range(3):
+            moved_box[d, m] = lo[t0 + sc.moved_tris[m], d]
+            moved_box[3 + d, m] = hi[t0 + sc.moved_tris[m], d]
+    # Vertex i's group: items mine[:n_mine], the vertex and the items holding it not yet taken.
+    degree = 0
+    for r in range(n_v):
+        degree = max(degree, start[items[r] + 1] - start[items[r]])
+    mine = np.empty(degree + 1, np.int64)
+    box = np.empty(6)
+    near_box = np.empty((6, 256))  # grown when more triangles are near
+    hit = np.empty(256, np.int64)
+    full = False
+    for r in range(n_v):
+        i = items[r]
+        mine[0] = i
+        n_mine = 1
+        for s in range(start[i], start[i + 1]):
+            k = held[s]
+            if flags[k] & _TAKEN:  # by a vertex before this one
+                continue
+            flags[k] |= _TAKEN
+            mine[n_mine] = k
+            n_mine += 1
+        for d in range(3):
+            box[d] = lo[i, d]
+            box[3 + d] = hi[i, d]
+        for m in range(1, n_mine):
+            for d in range(3):
+                box[d] = min(box[d], lo[mine[m], d])
+                box[3 + d] = max(box[3 + d], hi[mine[m], d])
+        found = _near_triangles(sc, box, moved_box, near)
+        if found > hit.shape[0]:
+            near_box = np.empty((6, 2 * found))
+            hit = np.empty(2 * found, np.int64)
+        for j in range(found):
+            for d in range(3):
+                near_box[d, j] = lo[t0 + near[j], d]
+                near_box[3 + d, j] = hi[t0 + near[j], d]
+        x_lo, y_lo, z_lo, x_hi, y_hi, z_hi = (
+            near_box[0],
+            near_box[1],
+            near_box[2],
+            near_box[3],
+            near_box[4],
+            near_box[5],
+        )
+        for m in range(n_mine):
+            k = mine[m]
+            # The near triangles whose boxes overlap item k's (without a branch per triangle); k
+            # overlaps nothing that the others own, whose boxes theirs hold.
+            ax, ay, az, bx, by, bz = lo[k, 0], lo[k, 1], lo[k, 2], hi[k, 0], hi[k, 1], hi[k, 2]
+            n_hit = 0
+            for j in range(found):
+                hit[n_hit] = j
+                n_hit += (
+                    (not ax > x_hi[j])
+                    & (not ay > y_hi[j])
+                    & (not az > z_hi[j])
+                    & (not x_lo[j] > bx)
+                    & (not y_lo[j] > by)
+                    & (not z_lo[j] > bz)
+                )
+            for h in range(n_hit):
+                u = near[hit[h]]
+                ku = t0 + u
+                if k < v_count:  # vertex k against triangle u
+                    a, b, c = tris[u, 0], tris[u, 1], tris[u, 2]
+                    if k == a or k == b or k == c:
+                        continue
+                    reach = thickness + skin[k] + max(skin[a], skin[b], skin[c])
+                    if _vt_apart(qb, center, k, ku, a, b, c, reach):
+                        continue
+                    d = _vt_distance(qb, k, a, b, c)
+                    if d >= reach:
+                        continue
+                    if n_vt == vt_pairs.shape[0]:
+                        full = True
+                        break
+                    vt_pairs[n_vt, 0] = k
+                    vt_pairs[n_vt, 1] = u
+                    vt_distance[n_vt] = d
+                    vt_rest_close[n_vt] = _UNKNOWN
+                    n_vt += 1
+                elif k < t0:  # edge k - V against the edges triangle u owns
+                    e = k - v_count
+                    a0, a1 = edges[e, 0], edges[e, 1]
+                    for o in range(3, 6):
+                        f = owned[u, o]
+                        if f < 0:
+                            break
+                        if flags[v_count + f] & _REFRESHED and f < e:
+                            continue
+                        b0, b1 = edges[f, 0], edges[f, 1]
+                        if b0 == a0 or b0 == a1 or b1 == a0 or b1 == a1:
+                            continue
+                        if not _boxes_overlap(lo, hi, k, v_count + f):
+                            continue
+                        reach = thickness + max(skin[a0], skin[a1]) + max(skin[b0], skin[b1])
+                        if _ee_apart(qb, center, k, v_count + f, a0, a1, b0, b1, reach):
+                            continue
+                        d = _ee_distance(qb, a0, a1, b0, b1)
+                        if d >= reach:
+                            continue
+                        if n_ee == ee_pairs.shape[0]:
+                            full = True
+                            break
+                        ee_pairs[n_ee, 0] = min(e, f)
+                        ee_pairs[n_ee, 1] = max(e, f)
+                        ee_distance[n_ee] = d
+                        ee_rest_close[n_ee] = _UNKNOWN
+                        n_ee += 1
+                else:  # the vertices triangle u owns against triangle k - V - E
+                    t = k - t0
+                    a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
+                    for o in range(3):
+                        w = owned[u, o]
+                        if w < 0:
+                            break
+                        if flags[w] & _REFRESHED or w == a or w == b or w == c:
+                            continue
+                        if not _boxes_overlap(lo, hi, w, k):
+                            continue
+                        reach = thickness + skin[w] + max(skin[a], skin[b], skin[c])
+                        if _vt_apart(qb, center, w, k, a, b, c, reach):
+                            continue
+                        d = _vt_distance(qb, w, a, b, c)
+                        if d >= reach:
+                            continue
+                        if n_vt == vt_pairs.shape[0]:
+                            full = True
+                            break
+                        vt_pairs[n_vt, 0] = w
+                        vt_pairs[n_vt, 1] = t
+                        vt_distance[n_vt] = d
+                        vt_rest_close[n_vt] = _UNKNOWN
+                        n_vt += 1
+                if full:
+                    break
+            if full:
+                break
+        if full:
+            break
+    for r in range(n_v, n):
+        flags[items[r]] &= ~_TAKEN
+    if full:
+        return False
+    counts[_VT_COUNT] = n_vt
+    counts[_EE_COUNT] = n_ee
+    return True
+
+
+@njit(cache=True)
+def _ensure_lists(q_prev, q, sc) -> bool:
+    """Make the pair lists valid for the path q_prev -> q and fill sc.deviation (see
+    `_update_lists`). Returns False when a buffer overflowed (the substep must be repeated)."""
     if sc.state[_FORCE_REBUILD] == 0.0 and _within_skins(q_prev, q, sc):
         return True
+    return _update_lists(q_prev, q, sc)
+
+
+@njit(cache=True)
+def _update_lists(q_prev, q, sc) -> bool:
+    """Make the pair lists valid for the path q_prev -> q, on which some vertex has moved more than
+    its half-skin (relative to the mean motion) since the lists were built (sc.deviation filled),
+    or when sc.state asks for a rebuild: refresh them for the vertices out of their skins
+    (`_refresh_lists`) or, when there are many, rebuild them. Returns False when a buffer
+    overflowed (the substep must be repeated)."""
+    qb, dev, skin = sc.build_q, sc.deviation, sc.skin
+    v_count = q.shape[0]
+    if sc.state[_FORCE_REBUILD] == 0.0:
+        for _ in range(REFRESH_ROUNDS):
+            if not _refresh_lists(q_prev, q, sc):
+                break
+            if _within_skins(q_prev, q, sc):
+                return True
     # Rebuild about the middle of the substep's path; each vertex's half-skin grows with its own
     # motion in this substep (relative to the mean), so the lists last a few substeps.
     m = np.zeros(3)
@@ -1296,8 +1714,7 @@ def prevent_self_crossing(q_prev, q, inv_mass, touched, sc):
         if attempt == FAILSAFE_REBUILDS:
             settled = False
             break
-        sc.state[_FORCE_REBUILD] = 1.0
-        if not _ensure_lists(q_prev, q, sc):
+        if not _update_lists(q_prev, q, sc):
             return False
     if not settled:
         # No fixed point within the pass budget: the start state is intersection-free, use it
@@ -1347,6 +1764,20 @@ def owned_items(tri_indices: np.ndarray, edge_indices: np.ndarray, vertex_count:
     owned[:, :3] = -np.sort(-owned[:, :3], axis=1)
     owned[:, 3:] = -np.sort(-owned[:, 3:], axis=1)
     return owned
+
+
+def vertex_items(tri_indices: np.ndarray, edge_indices: np.ndarray, vertex_count: int):
+    """(start (V + 1,) int64, items (2 E + 3 T,) int32): the edges and triangles that hold each
+    vertex, as item indices (V + edge, V + E + triangle), in increasing order; vertex i's are
+    items[start[i]:start[i + 1]] (see `SelfCollisionArrays.vertex_items`)."""
+    v, e, t = vertex_count, len(edge_indices), len(tri_indices)
+    edges, tris = np.asarray(edge_indices, np.int64), np.asarray(tri_indices, np.int64)
+    holder = np.concatenate([edges.ravel(), tris.ravel()])
+    item = np.concatenate([v + np.repeat(np.arange(e), 2), v + e + np.repeat(np.arange(t), 3)])
+    order = np.argsort(holder, kind="stable")
+    start = np.zeros(v + 1, np.int64)
+    np.cumsum(np.bincount(holder, minlength=v), out=start[1:])
+    return start, item[order].astype(np.int32)
 
 
 def skin_floor(rest_q: np.ndarray, tri_indices: np.ndarray, thickness: float) -> float:
@@ -1422,6 +1853,7 @@ class SelfCollision:
         v, e = len(rest), len(edges)
         items = v + e + len(tris)
         capacity = max(64, 4 * (v + e))
+        held_start, held = vertex_items(tris, edges, v)
         self.arrays = SelfCollisionArrays(
             enabled=np.array([1 if self.enabled else 0], np.int64),
             thickness=np.array([thickness]),
@@ -1455,6 +1887,12 @@ class SelfCollision:
             owned=owned_items(tris, edges, v),
             failsafe_pass=np.zeros(v, np.int32),
             failsafe_step=np.ones(v),
+            vertex_items_start=held_start,
+            vertex_items=held,
+            item_flags=np.zeros(items, np.uint8),
+            refresh_items=np.zeros(items, np.int64),
+            moved_tris=np.zeros(max(64, int(REFRESH_MOVED_FRACTION * len(tris))), np.int64),
+            near_tris=np.zeros(len(tris), np.int64),
         )
 
     def needs_retry(self) -> bool:
@@ -1509,14 +1947,17 @@ class SelfCollision:
 
     @property
     def stats(self) -> dict[str, int]:
-        """Counters since construction: list rebuilds, contact corrections, failsafe events (substeps
-        in which it stopped vertices short), vertices it stopped short, substeps in which it
-        reverted every vertex, and the current list sizes."""
+        """Counters since construction: list rebuilds, refreshes and the vertices they refreshed,
+        contact corrections, failsafe events (substeps in which it stopped vertices short),
+        vertices it stopped short, substeps in which it reverted every vertex, and the current
+        list sizes."""
         c = self.arrays.counts
         return {
             "vertex_triangle_pairs": int(c[_VT_COUNT]),
             "edge_edge_pairs": int(c[_EE_COUNT]),
             "rebuilds": int(c[_REBUILDS]),
+            "refreshes": int(c[_REFRESHES]),
+            "refreshed_vertices": int(c[_REFRESHED_VERTICES]),
             "contact_corrections": int(c[_CONTACTS]),
             "failsafe_events": int(c[_FAILSAFE]),
             "failsafe_vertices": int(c[_REVERTED]),
