@@ -54,10 +54,12 @@ longer reach instead of being capped. When only a few vertices have left their s
 refreshed instead (`_refresh_lists`): those vertices get new build positions and half-skins, and
 their pairs are dropped and searched anew in the last rebuild's grid; the other pairs keep theirs,
 so the lists again hold every pair within reach. On the lecture's scene at 64 x 64 this replaced
-half of the rebuilds (430 -> 211) by refreshes, each a few per cent of a rebuild's cost. Pair lists live in preallocated buffers; when a rebuild needs
-more room the stage sets a flag, and `SelfCollision.needs_retry` grows the buffers so that the
-solver repeats the substep from the same input state, with the lists rebuilt at its start (a run
-that grows its buffers is as deterministic as any other).
+half of the rebuilds (430 -> 211) by refreshes, each a few per cent of a rebuild's cost.
+
+Pair lists live in preallocated buffers; when a rebuild needs more room the stage sets a flag, and
+`SelfCollision.needs_retry` grows the buffers so that the solver repeats the substep from the same
+input state, with the lists rebuilt at its start (a run that grows its buffers is as deterministic
+as any other). A refresh that would overflow them rebuilds instead.
 
 Pairs that are closer than `thickness` in the cloth's rest shape (neighbours on a fine mesh) get no
 proximity response, which would fight the cloth's own elasticity; they still get continuous
