@@ -1287,6 +1287,47 @@ def _update_lists(q_prev, q, sc) -> bool:
 # Proximity response with friction.
 
 
+@njit(cache=True, inline="always")
+def _drift2(q_prev, q, qb, i, j):
+    """How far vertices i and j have moved relative to each other since the build, squared [m^2]:
+    the larger at the two ends of the paths q_prev -> q of |(x_i - qb_i) - (x_j - qb_j)|^2 (along
+    the straight paths it is largest at an end)."""
+    s0 = 0.0
+    s1 = 0.0
+    for d in range(3):
+        r = qb[j, d] - qb[i, d]
+        x = q_prev[i, d] - q_prev[j, d] + r
+        y = q[i, d] - q[j, d] + r
+        s0 += x * x
+        s1 += y * y
+    return max(s0, s1)
+
+
+@njit(cache=True, inline="always")
+def _stays_apart(q_prev, q, qb, vertex_triangle, i0, i1, i2, i3, distance, gap) -> bool:
+    """Whether a listed pair, vertex i0 and triangle (i1, i2, i3) (vertex_triangle) or edges i0-i1
+    and i2-i3, at distance [m] at the build, stays farther than gap on the paths q_prev -> q: a
+    point of one side minus a point of the other is a weighted mean of the differences of their
+    vertices, so the distance shrinks by at most the largest relative motion of a vertex of one
+    side against one of the other. Tighter than the deviations from the cloth's mean motion where
+    the pair moves together (a falling part of a cloth half of which has landed)."""
+    slack = distance - gap
+    if slack <= 0.0:
+        return False
+    if vertex_triangle:
+        drift = max(
+            _drift2(q_prev, q, qb, i0, i1), _drift2(q_prev, q, qb, i0, i2), _drift2(q_prev, q, qb, i0, i3)
+        )
+    else:
+        drift = max(
+            _drift2(q_prev, q, qb, i0, i2),
+            _drift2(q_prev, q, qb, i0, i3),
+            _drift2(q_prev, q, qb, i1, i2),
+            _drift2(q_prev, q, qb, i1, i3),
+        )
+    return drift < slack * slack
+
+
 @njit(cache=True)
 def _activate(q_prev, q, sc) -> int:
     """Collect the pairs that may be closer than thickness this substep and their reference normal
@@ -1299,13 +1340,15 @@ def _activate(q_prev, q, sc) -> int:
     ee_pairs, ee_distance, ee_rest_close = sc.ee_pairs, sc.ee_distance, sc.ee_rest_close
     active, active_ref, active_lambda = sc.active, sc.active_ref, sc.active_lambda
     n = 0
-    rest_q = sc.rest_q
+    rest_q, qb = sc.rest_q, sc.build_q
     for k in range(sc.counts[_VT_COUNT]):
         if vt_rest_close[k] == 1:
             continue
         v, t = vt_pairs[k, 0], vt_pairs[k, 1]
         a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
         if vt_distance[k] - dev[v] - max(dev[a], dev[b], dev[c]) >= thickness:
+            continue
+        if _stays_apart(q_prev, q, qb, True, v, a, b, c, vt_distance[k], thickness):
             continue
         if vt_rest_close[k] == _UNKNOWN:
             vt_rest_close[k] = _vt_distance(rest_q, v, a, b, c) < thickness
@@ -1334,6 +1377,8 @@ def _activate(q_prev, q, sc) -> int:
         e, f = ee_pairs[k, 0], ee_pairs[k, 1]
         a0, a1, b0, b1 = edges[e, 0], edges[e, 1], edges[f, 0], edges[f, 1]
         if ee_distance[k] - max(dev[a0], dev[a1]) - max(dev[b0], dev[b1]) >= thickness:
+            continue
+        if _stays_apart(q_prev, q, qb, False, a0, a1, b0, b1, ee_distance[k], thickness):
             continue
         if ee_rest_close[k] == _UNKNOWN:
             ee_rest_close[k] = _ee_distance(rest_q, a0, a1, b0, b1) < thickness
@@ -1625,7 +1670,7 @@ def _failsafe_passes(q_prev, q, inv_mass, touched, sc, stack, first) -> tuple[bo
     one the pairs of the vertices the pass before stopped short. Returns (whether a pass changed
     nothing, the last pass, whether any vertex was stopped short)."""
     gap = CCD_GAP_FACTOR * sc.thickness[0]
-    dev = sc.deviation
+    dev, qb = sc.deviation, sc.build_q
     tris, edges = sc.tri_indices, sc.edge_indices
     vt_pairs, vt_distance, ee_pairs, ee_distance = sc.vt_pairs, sc.vt_distance, sc.ee_pairs, sc.ee_distance
     n_vt, n_ee = sc.counts[_VT_COUNT], sc.counts[_EE_COUNT]
@@ -1642,13 +1687,15 @@ def _failsafe_passes(q_prev, q, inv_mass, touched, sc, stack, first) -> tuple[bo
             if vertex_triangle:
                 i0, t = vt_pairs[k, 0], vt_pairs[k, 1]
                 i1, i2, i3 = tris[t, 0], tris[t, 1], tris[t, 2]
-                bound = vt_distance[k] - dev[i0] - max(dev[i1], dev[i2], dev[i3])
+                distance = vt_distance[k]
+                bound = distance - dev[i0] - max(dev[i1], dev[i2], dev[i3])
             else:
                 e, f = ee_pairs[k - n_vt, 0], ee_pairs[k - n_vt, 1]
                 i0, i1, i2, i3 = edges[e, 0], edges[e, 1], edges[f, 0], edges[f, 1]
-                bound = ee_distance[k - n_vt] - max(dev[i0], dev[i1]) - max(dev[i2], dev[i3])
+                distance = ee_distance[k - n_vt]
+                bound = distance - max(dev[i0], dev[i1]) - max(dev[i2], dev[i3])
             if p == first:
-                if bound > gap:
+                if bound > gap or _stays_apart(q_prev, q, qb, vertex_triangle, i0, i1, i2, i3, distance, gap):
                     continue
             elif max(changed[i0], changed[i1], changed[i2], changed[i3]) != p - 1:
                 continue
