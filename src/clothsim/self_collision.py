@@ -253,7 +253,7 @@ class SelfCollisionArrays(NamedTuple):
         refresh_items: scratch for the items of a refresh, (V + E + T,) int64.
         moved_tris: the triangles with bit 2 set (counts holds how many), the capacity decides
             when a refresh rebuilds instead, int64.
-        near_tris: scratch for the triangles near an item, (T,) int64.
+        near_tris: scratch for the triangles near a box, (T,) int64.
     """
 
     enabled: np.ndarray
@@ -899,6 +899,19 @@ def _within_skins(q_prev, q, sc) -> bool:
     return within
 
 
+@njit(cache=True, inline="always")
+def _box_overlaps(lo, hi, k, box) -> bool:
+    """Whether item k's box overlaps box (lo x, y, z, hi x, y, z)."""
+    return not (
+        lo[k, 0] > box[3]
+        or lo[k, 1] > box[4]
+        or lo[k, 2] > box[5]
+        or box[0] > hi[k, 0]
+        or box[1] > hi[k, 1]
+        or box[2] > hi[k, 2]
+    )
+
+
 @njit(cache=True)
 def _near_triangles(sc, box, moved_box, near) -> int:
     """The triangles whose boxes overlap box (lo x, y, z, hi x, y, z), into near; returns how
@@ -946,19 +959,6 @@ def _near_triangles(sc, box, moved_box, near) -> int:
             & (not box[2] > z_hi[m])
         )
     return n
-
-
-@njit(cache=True, inline="always")
-def _box_overlaps(lo, hi, k, box) -> bool:
-    """Whether item k's box overlaps box (lo x, y, z, hi x, y, z)."""
-    return not (
-        lo[k, 0] > box[3]
-        or lo[k, 1] > box[4]
-        or lo[k, 2] > box[5]
-        or box[0] > hi[k, 0]
-        or box[1] > hi[k, 1]
-        or box[2] > hi[k, 2]
-    )
 
 
 @njit(cache=True)
