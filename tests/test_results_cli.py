@@ -109,6 +109,22 @@ def test_cli_run_writes_a_result_and_a_summary(tmp_path):
     assert result.frame_count == 7 and result.positions.shape[1] == 256
 
 
+def test_summary_says_when_the_first_frame_compiled_the_kernels():
+    """A first run spends most of its first frame compiling the kernels: the summary says so and
+    gives the real-time factor of the frames after it; a warm run's summary does not."""
+    from clothsim.cli import summary_line
+
+    cold = summary_line(60, 2.0, 101.0, 100.0, "out/sphere")
+    assert cold.startswith("clothsim: 60 frames (2.00 s simulated) in 101.00 s, 0.02x real time")
+    assert "100.0 s of it in the first frame, compiling the kernels" in cold
+    assert "2x real time after it" in cold  # 59 frames (1.967 s) in 1 s
+    assert cold.endswith("-> out/sphere")
+    warm = summary_line(60, 2.0, 1.0, 0.02, "out/sphere")
+    assert warm == "clothsim: 60 frames (2.00 s simulated) in 1.00 s, 2x real time -> out/sphere"
+    assert "compiling" not in summary_line(60, 2.0, 1.5, 0.9, "out")  # slow, but under a second
+    assert "compiling" not in summary_line(1, 1 / 30, 90.0, 90.0, "out")  # no other frame to compare
+
+
 def test_cli_overrides_reach_the_result(tmp_path):
     proc = run_cli(
         "run",

@@ -35,6 +35,11 @@ __all__ = ["main", "build_parser", "bundled_scene_path", "bundled_scene_names"]
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 
+SLOW_FIRST_FRAME = 5.0
+"""A first frame that takes over a second and this many times the mean of the others is taken to
+have compiled the kernels (a first run after installing or changing clothsim), and the summary
+says so."""
+
 
 class CommandError(Exception):
     """Bad input found by a command; printed as one line, exit status 2."""
@@ -169,9 +174,13 @@ def simulate(scene: Scene, out: str | None, *, quiet: bool, video: bool = False,
         + (", rendering" if recorder else "")
     )
 
+    first_frame = [0.0]
+
     def on_frame(done: int, _total: int) -> None:
         if recorder is not None:
             recorder.add(sim.state.particle_q, sim.time)
+        if done == 1:
+            first_frame[0] = time.perf_counter() - started
         bar.update(1)
 
     started = time.perf_counter()
@@ -192,11 +201,23 @@ def simulate(scene: Scene, out: str | None, *, quiet: bool, video: bool = False,
     bar.close()
     wall = time.perf_counter() - started
     videos = "".join(f", {p}" for p in recorder.targets) if recorder else ""
-    print(
-        f"clothsim: {total} frames ({sim.time:.2f} s simulated) in {wall:.2f} s, "
-        f"{sim.realtime_factor(wall):.2g}x real time -> {out_dir}{videos}"
-    )
+    print(summary_line(total, sim.time, wall, first_frame[0], f"{out_dir}{videos}"))
     return EXIT_OK
+
+
+def summary_line(frames: int, simulated: float, wall: float, first_frame: float, where: str) -> str:
+    """The one-line summary of a run of `frames` frames, `simulated` seconds in `wall` seconds, of
+    which the first frame took `first_frame`. When that frame compiled the kernels (see
+    SLOW_FIRST_FRAME), it says so and gives the real-time factor of the frames after it too."""
+    rate = f"{simulated / wall:.2g}x real time" if wall > 0 else "real time factor unknown"
+    rest = wall - first_frame
+    if frames > 1 and first_frame > 1.0 and rest > 0 and first_frame > SLOW_FIRST_FRAME * rest / (frames - 1):
+        after = simulated * (frames - 1) / frames / rest
+        rate += (
+            f" ({first_frame:.1f} s of it in the first frame, compiling the kernels, which later runs"
+            f" load from the cache; {after:.2g}x real time after it)"
+        )
+    return f"clothsim: {frames} frames ({simulated:.2f} s simulated) in {wall:.2f} s, {rate} -> {where}"
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
