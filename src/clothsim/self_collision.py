@@ -575,6 +575,28 @@ def _ee_apart(qb, center, ke, kf, a0, a1, b0, b1, reach) -> bool:
     return _axis_apart(m, extent, reach)
 
 
+@njit(cache=True, inline="always")
+def _vt_listed_distance(qb, center, skin, thickness, v, kt, a, b, c):
+    """The distance [m] at qb of vertex v from triangle abc (item kt) when it is within reach
+    (thickness plus the two sides' half-skins), else inf: `_vt_apart` first, then the exact
+    distance. The test of a candidate pair that the search of a rebuild and of a refresh share."""
+    reach = thickness + skin[v] + max(skin[a], skin[b], skin[c])
+    if _vt_apart(qb, center, v, kt, a, b, c, reach):
+        return math.inf
+    d = _vt_distance(qb, v, a, b, c)
+    return d if d < reach else math.inf
+
+
+@njit(cache=True, inline="always")
+def _ee_listed_distance(qb, center, skin, thickness, ke, kf, a0, a1, b0, b1):
+    """The same for edges a0-a1 (item ke) and b0-b1 (item kf)."""
+    reach = thickness + max(skin[a0], skin[a1]) + max(skin[b0], skin[b1])
+    if _ee_apart(qb, center, ke, kf, a0, a1, b0, b1, reach):
+        return math.inf
+    d = _ee_distance(qb, a0, a1, b0, b1)
+    return d if d < reach else math.inf
+
+
 @njit(cache=True)
 def _grid_arrays(sc):
     """The arrays that `_bucket_pairs` uses, as a plain tuple (a parallel loop cannot take the
@@ -690,11 +712,8 @@ def _bucket_pairs(g, order, p0, p1, vt0, vt1, ee0, ee1) -> tuple[int, int]:
                                     break
                                 if v == a or v == b or v == c or not _boxes_overlap(lo, hi, v, kb):
                                     continue
-                                reach = thickness + skin[v] + max(skin[a], skin[b], skin[c])
-                                if _vt_apart(qb, center, v, kb, a, b, c, reach):
-                                    continue
-                                d = _vt_distance(qb, v, a, b, c)
-                                if d >= reach:
+                                d = _vt_listed_distance(qb, center, skin, thickness, v, kb, a, b, c)
+                                if d == math.inf:
                                     continue
                                 if n_vt < vt1:
                                     vt_pairs[n_vt, 0] = v
@@ -722,11 +741,9 @@ def _bucket_pairs(g, order, p0, p1, vt0, vt1, ee0, ee1) -> tuple[int, int]:
                                     continue
                                 if not _boxes_overlap(lo, hi, v_count + e, v_count + f):
                                     continue
-                                reach = thickness + max(skin[a0], skin[a1]) + max(skin[b0], skin[b1])
-                                if _ee_apart(qb, center, v_count + e, v_count + f, a0, a1, b0, b1, reach):
-                                    continue
-                                d = _ee_distance(qb, a0, a1, b0, b1)
-                                if d >= reach:
+                                ke, kf = v_count + e, v_count + f
+                                d = _ee_listed_distance(qb, center, skin, thickness, ke, kf, a0, a1, b0, b1)
+                                if d == math.inf:
                                     continue
                                 if n_ee < ee1:
                                     ee_pairs[n_ee, 0] = min(e, f)
@@ -1049,6 +1066,19 @@ def _refresh_lists(q_prev, q, sc) -> bool:
     return ok
 
 
+@njit(cache=True, inline="always")
+def _put_pair(pairs, distance, rest_close, n, i, j, d) -> bool:
+    """Write pair (i, j) at distance d into row n of a pair buffer; False, writing nothing, when
+    the buffer is full."""
+    if n == pairs.shape[0]:
+        return False
+    pairs[n, 0] = i
+    pairs[n, 1] = j
+    distance[n] = d
+    rest_close[n] = _UNKNOWN
+    return True
+
+
 @njit(cache=True)
 def _search_refreshed(sc, n_v, n) -> bool:
     """The search of `_refresh_lists` for its items sc.refresh_items[:n] (flagged _REFRESHED), the
@@ -1153,19 +1183,10 @@ def _search_refreshed(sc, n_v, n) -> bool:
                     a, b, c = tris[u, 0], tris[u, 1], tris[u, 2]
                     if k == a or k == b or k == c:
                         continue
-                    reach = thickness + skin[k] + max(skin[a], skin[b], skin[c])
-                    if _vt_apart(qb, center, k, ku, a, b, c, reach):
+                    d = _vt_listed_distance(qb, center, skin, thickness, k, ku, a, b, c)
+                    if d == math.inf:
                         continue
-                    d = _vt_distance(qb, k, a, b, c)
-                    if d >= reach:
-                        continue
-                    if n_vt == vt_pairs.shape[0]:
-                        full = True
-                        break
-                    vt_pairs[n_vt, 0] = k
-                    vt_pairs[n_vt, 1] = u
-                    vt_distance[n_vt] = d
-                    vt_rest_close[n_vt] = _UNKNOWN
+                    full = not _put_pair(vt_pairs, vt_distance, vt_rest_close, n_vt, k, u, d)
                     n_vt += 1
                 elif k < t0:  # edge k - V against the edges triangle u owns
                     e = k - v_count
@@ -1181,20 +1202,15 @@ def _search_refreshed(sc, n_v, n) -> bool:
                             continue
                         if not _boxes_overlap(lo, hi, k, v_count + f):
                             continue
-                        reach = thickness + max(skin[a0], skin[a1]) + max(skin[b0], skin[b1])
-                        if _ee_apart(qb, center, k, v_count + f, a0, a1, b0, b1, reach):
+                        d = _ee_listed_distance(qb, center, skin, thickness, k, v_count + f, a0, a1, b0, b1)
+                        if d == math.inf:
                             continue
-                        d = _ee_distance(qb, a0, a1, b0, b1)
-                        if d >= reach:
-                            continue
-                        if n_ee == ee_pairs.shape[0]:
-                            full = True
-                            break
-                        ee_pairs[n_ee, 0] = min(e, f)
-                        ee_pairs[n_ee, 1] = max(e, f)
-                        ee_distance[n_ee] = d
-                        ee_rest_close[n_ee] = _UNKNOWN
+                        full = not _put_pair(
+                            ee_pairs, ee_distance, ee_rest_close, n_ee, min(e, f), max(e, f), d
+                        )
                         n_ee += 1
+                        if full:
+                            break
                 else:  # the vertices triangle u owns against triangle k - V - E
                     t = k - t0
                     a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
@@ -1206,20 +1222,13 @@ def _search_refreshed(sc, n_v, n) -> bool:
                             continue
                         if not _boxes_overlap(lo, hi, w, k):
                             continue
-                        reach = thickness + skin[w] + max(skin[a], skin[b], skin[c])
-                        if _vt_apart(qb, center, w, k, a, b, c, reach):
+                        d = _vt_listed_distance(qb, center, skin, thickness, w, k, a, b, c)
+                        if d == math.inf:
                             continue
-                        d = _vt_distance(qb, w, a, b, c)
-                        if d >= reach:
-                            continue
-                        if n_vt == vt_pairs.shape[0]:
-                            full = True
-                            break
-                        vt_pairs[n_vt, 0] = w
-                        vt_pairs[n_vt, 1] = t
-                        vt_distance[n_vt] = d
-                        vt_rest_close[n_vt] = _UNKNOWN
+                        full = not _put_pair(vt_pairs, vt_distance, vt_rest_close, n_vt, w, t, d)
                         n_vt += 1
+                        if full:
+                            break
                 if full:
                     break
             if full:
