@@ -29,6 +29,7 @@ from clothsim.self_collision import (
     _ee_apart,
     _vt_apart,
     _within_skins,
+    pair_buffers,
     point_triangle_closest,
     prevent_self_crossing,
     segment_segment_closest,
@@ -466,16 +467,9 @@ def _close_pairs(q, tris, edges, reach):
 def _searched_anew(a):
     """The (vertex-triangle, edge-edge) pair sets that a rebuild's search finds at the build
     positions and half-skins of arrays a, searched on a copy with room enough."""
-    room = 8 * a.vt_pairs.shape[0]
-    b = a._replace(
-        **{f: getattr(a, f).copy() for f in a._fields if isinstance(getattr(a, f), np.ndarray)},
-    )._replace(
-        vt_pairs=np.zeros((room, 2), np.int32),
-        vt_distance=np.zeros(room),
-        vt_rest_close=np.zeros(room, np.uint8),
-        ee_pairs=np.zeros((room, 2), np.int32),
-        ee_distance=np.zeros(room),
-        ee_rest_close=np.zeros(room, np.uint8),
+    b = a._replace(**{f: getattr(a, f).copy() for f in a._fields if isinstance(getattr(a, f), np.ndarray)})
+    b = b._replace(
+        **pair_buffers(8 * a.vt_pairs.shape[0]),
         cell_entries=np.zeros((4 * a.cell_entries.shape[0], 3), np.int64),
     )
     _build_lists(b)

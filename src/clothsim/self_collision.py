@@ -88,6 +88,7 @@ __all__ = [
     "segment_segment_closest",
     "cloth_edges",
     "owned_items",
+    "pair_buffers",
     "SELF_CONTACT_ITERATIONS",
     "SKIN_MIN_FACTOR",
     "SKIN_COARSE_FACTOR",
@@ -1866,6 +1867,22 @@ def skin_floor(rest_q: np.ndarray, tri_indices: np.ndarray, thickness: float) ->
     )
 
 
+def pair_buffers(capacity: int) -> dict[str, np.ndarray]:
+    """Empty pair buffers (the `SelfCollisionArrays` fields vt_*, ee_* and active*) for up to
+    `capacity` pairs of each kind, by field name."""
+    return {
+        "vt_pairs": np.zeros((capacity, 2), np.int32),
+        "vt_distance": np.zeros(capacity),
+        "vt_rest_close": np.zeros(capacity, np.uint8),
+        "ee_pairs": np.zeros((capacity, 2), np.int32),
+        "ee_distance": np.zeros(capacity),
+        "ee_rest_close": np.zeros(capacity, np.uint8),
+        "active": np.zeros(2 * capacity, np.int64),
+        "active_ref": np.zeros((2 * capacity, 3)),
+        "active_lambda": np.zeros(2 * capacity),
+    }
+
+
 def _table_size(n: int) -> int:
     return 1 << max(4, int(2 * max(n, 1) - 1).bit_length())
 
@@ -1927,15 +1944,7 @@ class SelfCollision:
             deviation=np.zeros(v),
             skin=np.zeros(v),
             skin_min=np.array([skin_floor(rest, tris, thickness)]),
-            vt_pairs=np.zeros((capacity, 2), np.int32),
-            vt_distance=np.zeros(capacity),
-            vt_rest_close=np.zeros(capacity, np.uint8),
-            ee_pairs=np.zeros((capacity, 2), np.int32),
-            ee_distance=np.zeros(capacity),
-            ee_rest_close=np.zeros(capacity, np.uint8),
-            active=np.zeros(2 * capacity, np.int64),
-            active_ref=np.zeros((2 * capacity, 3)),
-            active_lambda=np.zeros(2 * capacity),
+            **pair_buffers(capacity),
             item_lo=np.zeros((items, 3)),
             item_hi=np.zeros((items, 3)),
             item_pad=np.zeros(items),
@@ -1963,17 +1972,7 @@ class SelfCollision:
             a = a._replace(cell_entries=np.zeros((rows, 3), np.int64))
         need = int(max(a.counts[_VT_COUNT], a.counts[_EE_COUNT]))
         capacity = max(a.vt_pairs.shape[0], int(1.5 * need) + 64)
-        self.arrays = a._replace(
-            vt_pairs=np.zeros((capacity, 2), np.int32),
-            vt_distance=np.zeros(capacity),
-            vt_rest_close=np.zeros(capacity, np.uint8),
-            ee_pairs=np.zeros((capacity, 2), np.int32),
-            ee_distance=np.zeros(capacity),
-            ee_rest_close=np.zeros(capacity, np.uint8),
-            active=np.zeros(2 * capacity, np.int64),
-            active_ref=np.zeros((2 * capacity, 3)),
-            active_lambda=np.zeros(2 * capacity),
-        )
+        self.arrays = a._replace(**pair_buffers(capacity))
         self.arrays.counts[_OVERFLOW] = 0
         self.arrays.counts[_VT_COUNT] = 0
         self.arrays.counts[_EE_COUNT] = 0
