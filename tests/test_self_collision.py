@@ -27,6 +27,7 @@ from clothsim.self_collision import (
     SelfCollision,
     _build_lists,
     _ee_apart,
+    _triangles_apart,
     _vt_apart,
     _within_skins,
     pair_buffers,
@@ -112,6 +113,38 @@ def test_separating_axis_rejects_only_pairs_at_least_the_reach_apart():
             d2, _, _ = segment_segment_closest(tuple(q[3]), tuple(q[4]), tuple(q[5]), tuple(q[6]))
             assert math.sqrt(d2) >= reach
     assert min(rejected) > 300
+
+
+def _triangle_distance(q, t1, t2):
+    """The distance between triangles t1 and t2 (index triples into q): the least over their
+    vertex-triangle and edge-edge pairs, which is the distance unless they intersect (then 0 is
+    right and no separating axis exists)."""
+    p1, p2 = [tuple(q[i]) for i in t1], [tuple(q[i]) for i in t2]
+    best = min(
+        min(point_triangle_closest(x, *p2)[0] for x in p1), min(point_triangle_closest(x, *p1)[0] for x in p2)
+    )
+    for a0, a1 in ((p1[0], p1[1]), (p1[1], p1[2]), (p1[2], p1[0])):
+        for b0, b1 in ((p2[0], p2[1]), (p2[1], p2[2]), (p2[2], p2[0])):
+            best = min(best, segment_segment_closest(a0, a1, b0, b1)[0])
+    return math.sqrt(best)
+
+
+def test_triangle_axis_rejects_only_triangles_at_least_the_reach_apart():
+    """`_triangles_apart` (the broad phase's test of a pair of triangles before the items they own
+    are tested) on random triangles in a 2 cm box with random paddings: every pair it calls apart
+    is at least the sum of the paddings away (so is every pair of items they hold), and it rejects
+    many."""
+    rng = np.random.default_rng(11)
+    tris = np.array([[0, 1, 2], [3, 4, 5]])
+    rejected = 0
+    for _ in range(6000):
+        q = rng.uniform(-0.01, 0.01, size=(6, 3))
+        center = np.array([q[0:3].mean(axis=0), q[3:6].mean(axis=0)])
+        pad = rng.uniform(0.0002, 0.005, size=2)
+        if _triangles_apart(q, center, pad, tris, 0, 0, 1):
+            rejected += 1
+            assert _triangle_distance(q, (0, 1, 2), (3, 4, 5)) >= pad.sum()
+    assert rejected > 300
 
 
 def test_separating_axis_on_a_flat_sheet_and_at_coincident_centres():

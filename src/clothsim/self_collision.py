@@ -40,7 +40,8 @@ vertices, edges and triangles are padded by half the thickness plus a per-vertex
 the triangles' boxes are counting-sorted into a hashed grid: every vertex and every edge is owned
 by one triangle that holds it, whose box holds the item's box, so two items whose boxes overlap
 have owners whose boxes overlap. Within each bucket, the pairs of triangles whose boxes overlap are
-taken, each pair in the one bucket that holds the lower corner of the boxes' overlap, and the
+taken, each pair in the one bucket that holds the lower corner of the boxes' overlap; two that share
+no vertex are first tested along the axis through their centroids (`_triangles_apart`), and then the
 vertices each owns are tested against the other triangle and the edges each owns against the
 other's edges (their boxes, then a separating axis through their centres, `_axis_apart`, then the
 exact distance); pairs closer than thickness plus both half-skins are listed. The cost is linear in
@@ -577,6 +578,34 @@ def _ee_apart(qb, center, ke, kf, a0, a1, b0, b1, reach) -> bool:
 
 
 @njit(cache=True, inline="always")
+def _triangles_apart(qb, center, pad, tris, t0, t1, t2) -> bool:
+    """`_axis_apart` for triangles t1 and t2 (items t0 + t1 and t0 + t2) along the axis through
+    their centroids, with the reach of their boxes' paddings added (thickness plus each one's
+    largest half-skin): no pair of the items they own can then be within reach either, since an
+    item's points lie in its triangle and an item pair's reach is at most that sum. In a flat
+    sheet it rejects almost all the triangles near one another that share no vertex (the lecture
+    at 64 x 64, frame 18: 26.6 of 27.8 thousand), before their items are tested one by one."""
+    a1, b1, c1 = tris[t1, 0], tris[t1, 1], tris[t1, 2]
+    a2, b2, c2 = tris[t2, 0], tris[t2, 1], tris[t2, 2]
+    g1, g2 = _row(center, t0 + t1), _row(center, t0 + t2)
+    m = sub3(g2, g1)
+    x1, y1, z1 = sub3(_row(qb, a1), g1), sub3(_row(qb, b1), g1), sub3(_row(qb, c1), g1)
+    x2, y2, z2 = sub3(g2, _row(qb, a2)), sub3(g2, _row(qb, b2)), sub3(g2, _row(qb, c2))
+    extent = max(dot3(x1, m), dot3(y1, m), dot3(z1, m)) + max(dot3(x2, m), dot3(y2, m), dot3(z2, m))
+    return _axis_apart(m, extent, pad[t0 + t1] + pad[t0 + t2])
+
+
+@njit(cache=True, inline="always")
+def _share_vertex(tris, t1, t2) -> bool:
+    """Whether triangles t1 and t2 have a vertex in common."""
+    for u in range(3):
+        x = tris[t1, u]
+        if x == tris[t2, 0] or x == tris[t2, 1] or x == tris[t2, 2]:
+            return True
+    return False
+
+
+@njit(cache=True, inline="always")
 def _vt_listed_distance(qb, center, skin, thickness, v, kt, a, b, c):
     """The distance [m] at qb of vertex v from triangle abc (item kt) when it is within reach
     (thickness plus the two sides' half-skins), else inf: `_vt_apart` first, then the exact
@@ -614,6 +643,7 @@ def _grid_arrays(sc):
         sc.item_hi,
         sc.cell_start,
         sc.item_center,
+        sc.item_pad,
         sc.vt_pairs,
         sc.vt_distance,
         sc.vt_rest_close,
@@ -635,8 +665,8 @@ def _bucket_pairs(g, order, p0, p1, vt0, vt1, ee0, ee1) -> tuple[int, int]:
     `_build_lists`) into rows vt0 <= k < vt1 of the vertex-triangle buffers and ee0 <= k < ee1 of
     the edge-edge ones. Returns how many pairs of each kind the buckets hold (pairs beyond a slice
     are counted, not written). g: the `_grid_arrays` tuple."""
-    qb, tris, edges, owned, thickness_, skin, ent, lo, hi, cell_start, center = g[:11]
-    vt_pairs, vt_distance, vt_rest_close, ee_pairs, ee_distance, ee_rest_close = g[11:]
+    qb, tris, edges, owned, thickness_, skin, ent, lo, hi, cell_start, center, pad = g[:12]
+    vt_pairs, vt_distance, vt_rest_close, ee_pairs, ee_distance, ee_rest_close = g[12:]
     thickness = thickness_[0]
     v_count = qb.shape[0]
     t0 = v_count + edges.shape[0]
@@ -702,6 +732,10 @@ def _bucket_pairs(g, order, p0, p1, vt0, vt1, ee0, ee1) -> tuple[int, int]:
                         )
                     for f2 in range(found):
                         t2 = tri[partner[f2]]
+                        if not _share_vertex(tris, t1, t2) and _triangles_apart(
+                            qb, center, pad, tris, t0, t1, t2
+                        ):
+                            continue
                         # The vertices each triangle owns against the other triangle.
                         for side in range(2):
                             ta, tb = (t1, t2) if side == 0 else (t2, t1)
