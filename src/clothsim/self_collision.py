@@ -1013,6 +1013,18 @@ def _near_triangles(sc, box, moved_box, near) -> int:
     return n
 
 
+@njit(cache=True, inline="always")
+def _half_step_deviation(q_prev, q, i, step):
+    """Half of vertex i's step q_prev -> q relative to the mean step (3,) [m], in length: its
+    deviation from the middle of the path at either end, relative to the mean motion. A rebuild
+    and a refresh grow the half-skin of a vertex they set from it (SKIN_GROWTH)."""
+    s = 0.0
+    for d in range(3):
+        x = 0.5 * (q[i, d] - q_prev[i, d] - step[d])
+        s += x * x
+    return math.sqrt(s)
+
+
 @njit(cache=True)
 def _refresh_lists(q_prev, q, sc) -> bool:
     """Update the pair lists for the vertices that have left their skins (sc.deviation filled):
@@ -1072,12 +1084,9 @@ def _refresh_lists(q_prev, q, sc) -> bool:
         smallest = sc.skin_min[0]
         for r in range(n_v):
             i = items[r]
-            s2 = 0.0
             for d in range(3):
-                x = 0.5 * (q[i, d] - q_prev[i, d] - step[d])
-                s2 += x * x
                 qb[i, d] = 0.5 * (q_prev[i, d] + q[i, d]) - mid[d]
-            skin[i] = max(smallest, SKIN_GROWTH * math.sqrt(s2))
+            skin[i] = max(smallest, SKIN_GROWTH * _half_step_deviation(q_prev, q, i, step))
         _set_boxes(
             qb,
             skin,
@@ -1312,12 +1321,9 @@ def _update_lists(q_prev, q, sc) -> bool:
     m /= v_count
     smallest = sc.skin_min[0]
     for i in range(v_count):
-        s = 0.0
         for d in range(3):
-            x = 0.5 * (q[i, d] - q_prev[i, d] - m[d])
-            s += x * x
             qb[i, d] = 0.5 * (q_prev[i, d] + q[i, d])
-        dev[i] = math.sqrt(s)
+        dev[i] = _half_step_deviation(q_prev, q, i, m)
         skin[i] = max(smallest, SKIN_GROWTH * dev[i])
     sc.state[_FORCE_REBUILD] = 0.0
     _build_lists(sc)
