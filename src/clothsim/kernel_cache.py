@@ -13,6 +13,14 @@ directory can be made (no writable home), Numba's own locations are used.
 
 Importing this module calls `configure()`; `clothsim/__init__.py` imports it before any module
 that defines kernels, since Numba picks a kernel's cache directory when the kernel is defined.
+
+Compile each kernel once. A kernel that calls another compiled function with a constant
+(`f(x, 0)`, `f(x, False)`), or with a counter that starts from one (`n = 0`, then `n += 1`),
+passes it as a literal type (`Literal[int](0)`), and Numba compiles the callee for that literal
+as well as for int64; inside a parallel loop the loop index can arrive as uint64, a third
+version. So such calls pass `np.int64(...)` or `np.bool_(...)`, which are plain int64 and bool.
+On the lecture's scene this left a third of self-collision's largest kernels uncompiled twice
+(`_search_refreshed` took 14-20 s each time); see the README for the cold start.
 """
 
 from __future__ import annotations

@@ -864,7 +864,7 @@ def _build_lists(sc):
         sc.item_flags[t0 + sc.moved_tris[m]] &= ~_MOVED_BOX
     counts[_MOVED] = 0
     sc.cell_start[:] = 0
-    total = _grid_pass(sc, inv, False)
+    total = _grid_pass(sc, inv, np.bool_(False))  # not a literal (see clothsim.kernel_cache)
     counts[_ENTRIES] = total
     if total > sc.cell_entries.shape[0]:
         counts[_OVERFLOW] = 1
@@ -874,7 +874,7 @@ def _build_lists(sc):
         running += sc.cell_start[h]
         sc.cell_start[h] = running
     sc.cell_start[sc.cell_start.shape[0] - 1] = running
-    _grid_pass(sc, inv, True)
+    _grid_pass(sc, inv, np.bool_(True))
 
     # Chunks of about equal entry counts of the bucket order; chunk c searches the buckets
     # order[bucket[c]:bucket[c + 1]] and writes into its share of each pair buffer.
@@ -1042,8 +1042,9 @@ def _refresh_lists(q_prev, q, sc) -> bool:
     tris, edges, counts = sc.tri_indices, sc.edge_indices, sc.counts
     v_count = q.shape[0]
     t0 = v_count + edges.shape[0]
-    # The vertices out of their skins, then the edges and triangles that hold them, once each.
-    n_v = 0
+    # The vertices out of their skins, then the edges and triangles that hold them, once each
+    # (counted from np.int64(0), not a literal: see clothsim.kernel_cache).
+    n_v = np.int64(0)
     for i in range(v_count):
         if dev[i] > skin[i]:
             if n_v == REFRESH_MAX_VERTICES:
@@ -1098,7 +1099,7 @@ def _refresh_lists(q_prev, q, sc) -> bool:
             sc.item_pad,
             sc.item_center,
             items,
-            0,
+            np.int64(0),
             n,
         )
         ok = _search_refreshed(sc, n_v, n)
@@ -1592,9 +1593,9 @@ def solve_self_contacts(q_prev, q, inv_mass, touched, sc):
         return False
     n_vt, n_all = _activate(q_prev, q, sc)
     for _ in range(SELF_CONTACT_ITERATIONS):
-        _apply_pairs(q, q_prev, inv_mass, touched, sc, n_vt, n_all, False)
+        _apply_pairs(q, q_prev, inv_mass, touched, sc, n_vt, n_all, np.bool_(False))
     if sc.friction[0] > 0.0:
-        _apply_pairs(q, q_prev, inv_mass, touched, sc, n_vt, n_all, True)
+        _apply_pairs(q, q_prev, inv_mass, touched, sc, n_vt, n_all, np.bool_(True))
     return True
 
 
