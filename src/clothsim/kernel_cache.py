@@ -19,8 +19,9 @@ Compile each kernel once. A kernel that calls another compiled function with a c
 passes it as a literal type (`Literal[int](0)`), and Numba compiles the callee for that literal
 as well as for int64; inside a parallel loop the loop index can arrive as uint64, a third
 version. So such calls pass `np.int64(...)` or `np.bool_(...)`, which are plain int64 and bool.
-On the lecture's scene this left a third of self-collision's largest kernels uncompiled twice
-(`_search_refreshed` took 14-20 s each time); see the README for the cold start.
+On the lecture's scene 10 of the 58 versions compiled were such duplicates, among them one of
+self-collision's largest kernels (`_search_refreshed`, 14-20 s to compile); see the README
+(Performance) for the cold start.
 """
 
 from __future__ import annotations
