@@ -408,7 +408,7 @@ def _point_triangle_distance(p, a, b, c):
     the tests that need only the distance (a list search's exact test, a pair's rest distance,
     continuous detection), which then call it instead of each holding a copy. The copies had
     made each of those kernels take seconds longer to compile, and the search of a rebuild
-    slower (0.89-0.93 of the time without them, on saved states of the lecture and the pile at
+    slower (0.90-0.945 of the time without them, on saved states of the lecture and the pile at
     64 x 64)."""
     return math.sqrt(point_triangle_closest(p, a, b, c)[0])
 
