@@ -431,9 +431,9 @@ def solve_distance_stencil(
     chunks = (n + STENCIL_PARALLEL_MIN - 1) // STENCIL_PARALLEL_MIN
     # Arguments to the helpers are np.int64, never a constant or a prange index: each helper then
     # compiles once (see clothsim.kernel_cache).
-    zero = np.int64(0)
+    z = np.int64(0)
     if chunks == 1:
-        _state_to_rows(q, q_prev, inv_mass, rows, zero, n)
+        _state_to_rows(q, q_prev, inv_mass, rows, z, n)
     else:
         for chunk in prange(chunks):
             end = min(n, (chunk + 1) * STENCIL_PARALLEL_MIN)
@@ -445,43 +445,18 @@ def solve_distance_stencil(
             count = nz if s == 0 else (nz - parity) // 2
             if count * nx < STENCIL_PARALLEL_MIN:
                 _stencil_task(
-                    rows,
-                    rest,
-                    stiffness,
-                    lambdas,
-                    work,
-                    zero,
-                    s,
-                    parity,
-                    zero,
-                    count,
-                    nx,
-                    gamma,
-                    inv_dt2,
-                    first,
+                    rows, rest, stiffness, lambdas, work, z, s, parity, z, count, nx, gamma, inv_dt2, first
                 )
                 continue
             for task in prange((count + STENCIL_TASK_ROWS - 1) // STENCIL_TASK_ROWS):
-                r0 = task * STENCIL_TASK_ROWS
+                t = np.int64(task)
+                r0 = t * STENCIL_TASK_ROWS
                 r1 = min(count, r0 + STENCIL_TASK_ROWS)
                 _stencil_task(
-                    rows,
-                    rest,
-                    stiffness,
-                    lambdas,
-                    work,
-                    np.int64(task),
-                    s,
-                    parity,
-                    r0,
-                    r1,
-                    nx,
-                    gamma,
-                    inv_dt2,
-                    first,
+                    rows, rest, stiffness, lambdas, work, t, s, parity, r0, r1, nx, gamma, inv_dt2, first
                 )
     if chunks == 1:
-        _rows_to_state(rows, q, zero, n)
+        _rows_to_state(rows, q, z, n)
     else:
         for chunk in prange(chunks):
             _rows_to_state(rows, q, chunk * STENCIL_PARALLEL_MIN, min(n, (chunk + 1) * STENCIL_PARALLEL_MIN))
