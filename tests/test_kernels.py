@@ -459,7 +459,7 @@ def _jittered_grid(shape, precision):
     return model, q, q_prev
 
 
-def _stencil_sweeps(model, q, q_prev, iterations, dt):
+def _stencil_sweeps(model, q, q_prev, iterations, dt, parallel=True):
     """The positions and the multipliers (4, V) after `solve_distance_stencil`."""
     solver = XPBDSolver(model, layout="stencil")
     nx, rows, rest, stiffness, lam, work = solver._stencil
@@ -477,6 +477,7 @@ def _stencil_sweeps(model, q, q_prev, iterations, dt):
         iterations,
         model.damping_time,
         dt,
+        parallel,
     )
     return x, lam
 
@@ -488,12 +489,15 @@ def test_xpbd_grid_stencil_equals_the_block_layout(precision, shape):
     the reference above checks: both sweep the same springs in the same colour order, with the
     same arithmetic per spring, so they agree to rounding (`_tolerances`). 260 x 140: an even nx
     (runs along x over several rows), colours of more than STENCIL_PARALLEL_MIN springs (rows in
-    parallel tasks, the last one short); 61 x 37: an odd nx, one row per run, colours on one
-    thread; 2 x 5: one spring per row along x."""
+    parallel tasks, the last one short); 61 x 37: an odd nx, one row per run, the colours along x
+    in parallel tasks and the others (fewer than STENCIL_PARALLEL_MIN springs) on the calling
+    thread; 2 x 5: one spring per row along x, all on the calling thread."""
     model, q, q_prev = _jittered_grid(shape, precision)
     nx, nz = shape
     if shape == (260, 140):
         assert (nz // 2) * nx >= STENCIL_PARALLEL_MIN and (nz // 2) % STENCIL_TASK_ROWS != 0
+    if shape == (61, 37):
+        assert nz * nx >= STENCIL_PARALLEL_MIN > (nz // 2) * nx
     dt = 1.0 / 900
     blocks = q.copy()
     lam_blocks = np.zeros(model.spring_count, model.dtype)
@@ -510,6 +514,7 @@ def test_xpbd_grid_stencil_equals_the_block_layout(precision, shape):
         model.spring_block_color_offsets,
         3,
         dt,
+        True,
     )
     stencil, lam_stencil = _stencil_sweeps(model, q, q_prev, 3, dt)
     assert np.abs(blocks - q).max() > 1e-4  # the sweeps did move the particles
@@ -544,18 +549,19 @@ def test_grid_colours_share_no_particle(shape):
 
 def test_xpbd_grid_stencil_gives_the_same_bits_on_one_thread_and_several():
     """The rows of a colour share no particle and each runs in a fixed order, so the parallel
-    tasks give bitwise what one thread gives."""
+    tasks give bitwise what one thread gives, and so does the serial path (parallel=False: every
+    colour in one call, no parallel launch)."""
     model, q, q_prev = _jittered_grid((260, 140), "float32")
     threads = numba.get_num_threads()
     results = []
     try:
-        for n in (1, max(2, threads)):
+        for n, parallel in ((1, True), (max(2, threads), True), (max(2, threads), False)):
             numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
-            x, lam = _stencil_sweeps(model, q, q_prev, 2, 1.0 / 900)
+            x, lam = _stencil_sweeps(model, q, q_prev, 2, 1.0 / 900, parallel)
             results.append(x.tobytes() + lam.tobytes())
     finally:
         numba.set_num_threads(threads)
-    assert results[0] == results[1]
+    assert results[0] == results[1] == results[2]
 
 
 def test_xpbd_uses_the_stencil_for_a_grid_and_blocks_for_a_mesh():

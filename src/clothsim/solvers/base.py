@@ -27,6 +27,9 @@ class Solver:
             `step` runs inside every substep; a disabled one until `use_self_collision`.
         launch: the choice between parallel and serial substeps
             (`clothsim.solvers.launch.LaunchChooser`).
+        parallel: whether the substep being run has all of Numba's threads (set by `step`): on
+            one thread, kernels whose parallel loops would only add launch overhead take their
+            serial path instead (the result is bitwise the same).
     """
 
     name = "solver"
@@ -42,6 +45,7 @@ class Solver:
         self.self_collision = SelfCollision(model, enabled=False)
         self._threads = numba.get_num_threads()
         self.launch = LaunchChooser(enabled=self._threads > 1)
+        self.parallel = self.launch.enabled
         self._entry_key = None
         self._entry = None
 
@@ -56,6 +60,7 @@ class Solver:
     def step(self, model, state_in, state_out, contacts, dt: float) -> None:
         """Advance state_in by dt [s] into state_out (the caller swaps them)."""
         parallel = self.launch.choose()
+        self.parallel = parallel
         if not parallel:
             numba.set_num_threads(1)
         started = time.perf_counter()

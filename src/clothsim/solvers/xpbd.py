@@ -110,12 +110,16 @@ STENCIL_DIRECTIONS = 4
 """The grid stencil's spring directions: the first four of `clothsim.model.GRID_DIRECTIONS`
 (stretch along x and z, the two shear diagonals)."""
 
-STENCIL_PARALLEL_MIN = 16384
+STENCIL_PARALLEL_MIN = 2048
 """A colour of the grid stencil with fewer springs (counted as rows times nx) runs on the calling
-thread; so does the copy into rows of a cloth with fewer particles. Measured, two sweeps on two
-threads: at 64 x 64 (colours of 2048-4096) parallel colours took 131-146 us against 121-126 us
-serially; at 128 x 128 (8192-16384) the two were within the noise (300-600 us in runs minutes
-apart); at 256 x 256 parallel ones took 1.2-1.5 ms against 2.1 ms."""
+thread; so does the copy into rows of a cloth with fewer particles. Where a colour's work is as
+short as a parallel launch, the launch does not pay, and how short that is depends on the machine.
+Measured, two sweeps on two threads against the colours all serial, alternated in one process on
+the lecture's state at frame 20: on a 2 GHz two-core EPYC (Zen 1), where two sweeps at 64 x 64
+take 0.4 ms, 0.76-0.81 of the time at 64 x 64 (every colour parallel from 2048 springs; 0.90
+with only the colours of 4096 parallel) and 0.64-0.75 at 128 x 128; on a faster two-core machine
+(0.12 ms for two sweeps at 64 x 64) parallel colours at 64 x 64 had taken 131-146 us against
+121-126 us."""
 
 STENCIL_TASK_ROWS = 8
 """Rows of one stencil colour per parallel work item."""
@@ -179,13 +183,16 @@ def solve_distance_constraints(
     block_color_offsets,
     iterations,
     dt,
+    parallel,
 ):
     """Gauss-Seidel sweeps over distance constraints C = |x_j - x_i| - rest with compliance 1/k,
     in place on q (V, 3); the XPBD multipliers accumulate over the sweeps in lambdas (S,).
 
     q_prev: positions at the start of the substep [m] (for the damping term); stiffness [N/m];
     damping_time [s]; blocks as in `clothsim.model.block_elements` (the blocks of one colour
-    share no particle; groups of BLOCK_LANES of them run in parallel); dt [s].
+    share no particle; groups of BLOCK_LANES of them run in parallel); dt [s]. parallel: False
+    runs every colour on the calling thread, with no parallel launch (the solver's serial
+    substeps, `clothsim.solvers.launch`); the result is bitwise the same either way.
     """
     real = q.dtype.type
     gamma = real(damping_time / dt)  # alpha~ beta~ / dt with beta = damping_time * k
@@ -193,7 +200,7 @@ def solve_distance_constraints(
     for sweep in range(iterations):
         for color in range(block_color_offsets.shape[0] - 1):
             first, last = block_color_offsets[color], block_color_offsets[color + 1]
-            if block_offsets[last] - block_offsets[first] < PARALLEL_MIN_DISTANCE:
+            if not parallel or block_offsets[last] - block_offsets[first] < PARALLEL_MIN_DISTANCE:
                 distance_blocks(
                     q,
                     q_prev,
@@ -411,7 +418,7 @@ def _rows_to_state(rows, q, start, end):
 
 @njit(cache=True, parallel=True)
 def solve_distance_stencil(
-    q, q_prev, inv_mass, rows, rest, stiffness, lambdas, work, nx, iterations, damping_time, dt
+    q, q_prev, inv_mass, rows, rest, stiffness, lambdas, work, nx, iterations, damping_time, dt, parallel
 ):
     """`solve_distance_constraints` for a grid cloth with nx particles along x, in the stencil
     layout (`distance_stencil`: rest, stiffness and the multipliers lambdas are (4, V)).
@@ -419,8 +426,9 @@ def solve_distance_stencil(
     The springs are swept in the model's colour order (`clothsim.model.grid_spring_colors`):
     direction s from even, then odd columns (s = 0) or rows; every colour is a set of whole rows,
     which run in groups of STENCIL_TASK_ROWS in parallel when the colour has STENCIL_PARALLEL_MIN
-    springs or more. rows (7, V + 1): scratch for the positions as structure of arrays
-    (`_state_to_rows`, copied in chunks of STENCIL_PARALLEL_MIN particles); work
+    springs or more and parallel is True (else on the calling thread, as in
+    `solve_distance_constraints`). rows (7, V + 1): scratch for the positions as structure of
+    arrays (`_state_to_rows`, copied in chunks of STENCIL_PARALLEL_MIN particles); work
     (tasks, 4, STENCIL_TASK_ROWS nx): each task's projections.
     """
     real = q.dtype.type
@@ -428,7 +436,7 @@ def solve_distance_stencil(
     inv_dt2 = real(1.0 / (dt * dt))
     n = q.shape[0]
     nz = n // nx
-    chunks = (n + STENCIL_PARALLEL_MIN - 1) // STENCIL_PARALLEL_MIN
+    chunks = (n + STENCIL_PARALLEL_MIN - 1) // STENCIL_PARALLEL_MIN if parallel else 1
     # Arguments to the helpers are np.int64, never a constant or a prange index: each helper then
     # compiles once (see clothsim.kernel_cache).
     z = np.int64(0)
@@ -443,7 +451,7 @@ def solve_distance_stencil(
         for color in range(2 * STENCIL_DIRECTIONS):
             s, parity = color // 2, color % 2
             count = nz if s == 0 else (nz - parity) // 2
-            if count * nx < STENCIL_PARALLEL_MIN:
+            if not parallel or count * nx < STENCIL_PARALLEL_MIN:
                 _stencil_task(
                     rows, rest, stiffness, lambdas, work, z, s, parity, z, count, nx, gamma, inv_dt2, first
                 )
@@ -542,6 +550,7 @@ def solve_bending_constraints(
     block_offsets,
     block_color_offsets,
     dt,
+    parallel,
 ):
     """One Gauss-Seidel sweep over the bending constraints with compliance 1/k, in place on q
     (V, 3) (`bending_blocks`).
@@ -555,7 +564,7 @@ def solve_bending_constraints(
     inv_dt2 = real(1.0 / (dt * dt))
     for color in range(block_color_offsets.shape[0] - 1):
         first, last = block_color_offsets[color], block_color_offsets[color + 1]
-        if block_offsets[last] - block_offsets[first] < PARALLEL_MIN_BENDING:
+        if not parallel or block_offsets[last] - block_offsets[first] < PARALLEL_MIN_BENDING:
             bending_blocks(
                 q,
                 q_prev,
@@ -633,13 +642,15 @@ def xpbd_substep(
     contact_collider,
     contact_count,
     self_collision,
+    parallel,
     dt,
 ):
     """One XPBD substep from (q, qd) to (q_out, qd_out).
 
     The distance constraints run in the grid stencil when stencil_rows has columns
     (`distance_stencil`, a grid of grid_nx particles along x), else in the model's blocks; the
-    other layout's arrays are then empty.
+    other layout's arrays are then empty. parallel: False when the substep runs on one thread
+    (`Solver.parallel`): the constraint sweeps then launch no parallel loops.
     """
     if drag > 0.0:
         accumulate_vertex_normals(q, tri_indices, normals, normal_starts, normal_incident, tri_normals)
@@ -667,6 +678,7 @@ def xpbd_substep(
             stretch_iterations,
             damping_time,
             dt,
+            parallel,
         )
     else:
         solve_distance_constraints(
@@ -682,6 +694,7 @@ def xpbd_substep(
             spring_block_colors,
             stretch_iterations,
             dt,
+            parallel,
         )
     solve_bending_constraints(
         q_out,
@@ -696,6 +709,7 @@ def xpbd_substep(
         bend_blocks,
         bend_block_colors,
         dt,
+        parallel,
     )
     resolve_all_contacts(
         colliders,
@@ -800,6 +814,7 @@ class XPBDSolver(Solver):
             contacts.contact_collider,
             contacts.contact_count,
             self.self_collision.arrays,
+            self.parallel,
             float(dt),
         )
         self._run_compiled(xpbd_substep, args, (contacts.colliders.arrays, self.self_collision.arrays))
