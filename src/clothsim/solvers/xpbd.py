@@ -95,7 +95,9 @@ XPBD_STRETCH_ITERATIONS = 2
 
 BLOCK_LANES = 4
 """Blocks of one colour that one thread works through together, element by element (see
-`distance_blocks`)."""
+`distance_blocks`); a colour that runs on the calling thread takes its groups in turn (measured,
+the lecture's bending sweep on one thread: 0.89 of the time of all of a colour's 15-16 blocks
+at once)."""
 
 PARALLEL_MIN_DISTANCE = 4096
 """A colour with fewer distance constraints runs on the calling thread: its work (~10 ns per
@@ -201,21 +203,22 @@ def solve_distance_constraints(
         for color in range(block_color_offsets.shape[0] - 1):
             first, last = block_color_offsets[color], block_color_offsets[color + 1]
             if not parallel or block_offsets[last] - block_offsets[first] < PARALLEL_MIN_DISTANCE:
-                distance_blocks(
-                    q,
-                    q_prev,
-                    inv_mass,
-                    indices,
-                    rest,
-                    stiffness,
-                    lambdas,
-                    gamma,
-                    inv_dt2,
-                    sweep == 0,
-                    block_offsets,
-                    first,
-                    last,
-                )
+                for b0 in range(first, last, BLOCK_LANES):  # the parallel loop's groups, in turn
+                    distance_blocks(
+                        q,
+                        q_prev,
+                        inv_mass,
+                        indices,
+                        rest,
+                        stiffness,
+                        lambdas,
+                        gamma,
+                        inv_dt2,
+                        sweep == 0,
+                        block_offsets,
+                        b0,
+                        min(last, b0 + BLOCK_LANES),
+                    )
                 continue
             for group in prange((last - first + BLOCK_LANES - 1) // BLOCK_LANES):
                 b0 = first + group * BLOCK_LANES
@@ -569,21 +572,22 @@ def solve_bending_constraints(
     for color in range(block_color_offsets.shape[0] - 1):
         first, last = block_color_offsets[color], block_color_offsets[color + 1]
         if not parallel or block_offsets[last] - block_offsets[first] < PARALLEL_MIN_BENDING:
-            bending_blocks(
-                q,
-                q_prev,
-                inv_mass,
-                indices,
-                weights,
-                cos_rest,
-                sin_rest,
-                stiffness,
-                gamma,
-                inv_dt2,
-                block_offsets,
-                first,
-                last,
-            )
+            for b0 in range(first, last, BLOCK_LANES):  # the parallel loop's groups, in turn
+                bending_blocks(
+                    q,
+                    q_prev,
+                    inv_mass,
+                    indices,
+                    weights,
+                    cos_rest,
+                    sin_rest,
+                    stiffness,
+                    gamma,
+                    inv_dt2,
+                    block_offsets,
+                    b0,
+                    min(last, b0 + BLOCK_LANES),
+                )
             continue
         for group in prange((last - first + BLOCK_LANES - 1) // BLOCK_LANES):
             b0 = first + group * BLOCK_LANES
