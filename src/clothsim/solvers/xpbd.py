@@ -487,7 +487,6 @@ def bending_blocks(
     (`dihedral_angle_and_gradient`).
     """
     zero = q.dtype.type(0.0)
-    one = q.dtype.type(1.0)
     longest = 0
     for b in range(b0, b1):
         longest = max(longest, offsets[b + 1] - offsets[b])
@@ -505,21 +504,18 @@ def bending_blocks(
                 continue
             k0, k1, k2, k3 = weights[e, 0], weights[e, 1], weights[e, 2], weights[e, 3]
             if k2 != 0.0:
-                # xpbd_delta_lambda per component (lambda zero: one sweep), its denominator,
-                # the same for the three, inverted once: one division per hinge, not three.
                 gwg = w0 * k0 * k0 + w1 * k1 * k1 + w2 * k2 * k2 + w3 * k3 * k3
-                inv = one / (gwg + gamma * gwg + inv_dt2 / k)
-                s0, s1, s2, s3 = w0 * k0 * inv, w1 * k1 * inv, w2 * k2 * inv, w3 * k3 * inv
+                alpha = inv_dt2 / k
                 for d in range(3):
                     c = k0 * q[i0, d] + k1 * q[i1, d] + k2 * q[i2, d] + k3 * q[i3, d]
                     c_dot_dt = c - (
                         k0 * q_prev[i0, d] + k1 * q_prev[i1, d] + k2 * q_prev[i2, d] + k3 * q_prev[i3, d]
                     )
-                    r = -(c + gamma * c_dot_dt)
-                    q[i0, d] += s0 * r
-                    q[i1, d] += s1 * r
-                    q[i2, d] += s2 * r
-                    q[i3, d] += s3 * r
+                    dl = xpbd_delta_lambda(c, gwg, alpha, gamma, c_dot_dt, zero)
+                    q[i0, d] += w0 * k0 * dl
+                    q[i1, d] += w1 * k1 * dl
+                    q[i2, d] += w2 * k2 * dl
+                    q[i3, d] += w3 * k3 * dl
                 continue
             x0 = (q[i0, 0], q[i0, 1], q[i0, 2])
             x1 = (q[i1, 0], q[i1, 1], q[i1, 2])
