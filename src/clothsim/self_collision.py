@@ -1395,19 +1395,36 @@ def _stays_apart(q_prev, q, qb, vertex_triangle, i0, i1, i2, i3, distance, gap) 
 
 
 @njit(cache=True)
-def _activate(q_prev, q, sc) -> int:
-    """Collect the pairs that may be closer than thickness this substep and their reference normal
-    from the start positions. Returns (vertex-triangle entries, all entries): edge-edge entries follow
-    the vertex-triangle ones and hold -1 - (index of the edge-edge pair)."""
-    thickness = sc.thickness[0]
-    dev = sc.deviation
-    tris, edges = sc.tri_indices, sc.edge_indices
-    vt_pairs, vt_distance, vt_rest_close = sc.vt_pairs, sc.vt_distance, sc.vt_rest_close
-    ee_pairs, ee_distance, ee_rest_close = sc.ee_pairs, sc.ee_distance, sc.ee_rest_close
-    active, active_ref, active_lambda = sc.active, sc.active_ref, sc.active_lambda
-    n = 0
-    rest_q, qb = sc.rest_q, sc.build_q
-    for k in range(sc.counts[_VT_COUNT]):
+def _activate_arrays(sc):
+    """The arrays that `_activate_vt` and `_activate_ee` use, as a plain tuple (see `_grid_arrays`)."""
+    return (
+        sc.thickness,
+        sc.deviation,
+        sc.tri_indices,
+        sc.edge_indices,
+        sc.rest_q,
+        sc.build_q,
+        sc.vt_pairs,
+        sc.vt_distance,
+        sc.vt_rest_close,
+        sc.ee_pairs,
+        sc.ee_distance,
+        sc.ee_rest_close,
+        sc.active,
+        sc.active_ref,
+    )
+
+
+@njit(cache=True)
+def _activate_vt(q_prev, q, g, k0, k1) -> int:
+    """The listed vertex-triangle pairs k0 <= k < k1 that may be closer than thickness this
+    substep, with their reference normals from the start positions, into rows k0, k0 + 1, ... of
+    active and active_ref (in list order). Returns how many. g: the `_activate_arrays` tuple."""
+    thickness_, dev, tris, _, rest_q, qb, vt_pairs, vt_distance, vt_rest_close = g[:9]
+    active, active_ref = g[12], g[13]
+    thickness = thickness_[0]
+    n = k0
+    for k in range(k0, k1):
         if vt_rest_close[k] == 1:
             continue
         v, t = vt_pairs[k, 0], vt_pairs[k, 1]
@@ -1434,17 +1451,26 @@ def _activate(q_prev, q, sc) -> int:
         active[n] = k
         for d in range(3):
             active_ref[n, d] = sign * nrm[d] / ln
-        active_lambda[n] = 0.0
         n += 1
-    n_vt = n
-    for k in range(sc.counts[_EE_COUNT]):
+    return n - k0
+
+
+@njit(cache=True)
+def _activate_ee(q_prev, q, g, k0, k1, row0) -> int:
+    """The same for the listed edge-edge pairs k0 <= k < k1, into rows row0 + k0, ... (entries
+    -1 - k)."""
+    thickness_, dev, _, edges, rest_q, _, _, _, _, ee_pairs, ee_distance, ee_rest_close = g[:12]
+    active, active_ref = g[12], g[13]
+    thickness = thickness_[0]
+    n = row0 + k0
+    for k in range(k0, k1):
         if ee_rest_close[k] == 1:
             continue
         e, f = ee_pairs[k, 0], ee_pairs[k, 1]
         a0, a1, b0, b1 = edges[e, 0], edges[e, 1], edges[f, 0], edges[f, 1]
         if ee_distance[k] - max(dev[a0], dev[a1]) - max(dev[b0], dev[b1]) >= thickness:
             continue
-        if _stays_apart(q_prev, q, qb, False, a0, a1, b0, b1, ee_distance[k], thickness):
+        if _stays_apart(q_prev, q, g[5], False, a0, a1, b0, b1, ee_distance[k], thickness):
             continue
         if ee_rest_close[k] == _UNKNOWN:
             ee_rest_close[k] = _ee_distance(rest_q, a0, a1, b0, b1) < thickness
@@ -1466,8 +1492,58 @@ def _activate(q_prev, q, sc) -> int:
         active[n] = -1 - k
         for d in range(3):
             active_ref[n, d] = r[d] / ln
-        active_lambda[n] = 0.0
         n += 1
+    return n - row0 - k0
+
+
+_ACTIVATE_CHUNKS = 32
+"""`_activate` tests each kind of listed pair in this many chunks, in parallel (a fixed split, so
+the same active pairs in the same order on any number of threads)."""
+
+
+@njit(cache=True, parallel=True)
+def _activate(q_prev, q, sc) -> int:
+    """Collect the pairs that may be closer than thickness this substep and their reference normal
+    from the start positions. Returns (vertex-triangle entries, all entries): edge-edge entries follow
+    the vertex-triangle ones and hold -1 - (index of the edge-edge pair).
+
+    The chunks of each list are tested in parallel, each into the rows of its own pairs
+    (`_activate_vt`, `_activate_ee`), and then moved down, in chunk order, to follow one another:
+    the order of the lists, whatever the thread count. Measured on the lecture at 64 x 64, two
+    threads, against the serial loop it replaced: 0.63 of the time at frame 11 (29 thousand pairs
+    listed, 7 thousand active), 0.70-0.79 at frames 30 and 45 (4-6 thousand listed); the whole
+    lecture 0.98 (compare_builds, bitwise equal)."""
+    g = _activate_arrays(sc)
+    n_vt_listed, n_ee_listed = sc.counts[_VT_COUNT], sc.counts[_EE_COUNT]
+    chunks = _ACTIVATE_CHUNKS
+    found = np.zeros(2 * chunks, np.int64)
+    # Task 2c tests chunk c of the vertex-triangle list, task 2c + 1 that of the edge-edge list:
+    # the threads' contiguous shares of the tasks then hold as many of each.
+    for task in prange(2 * chunks):
+        j = np.int64(task)  # not a prange index (see clothsim.kernel_cache)
+        c = j // 2
+        if j % 2 == 0:
+            k0, k1 = c * n_vt_listed // chunks, (c + 1) * n_vt_listed // chunks
+            found[c] = _activate_vt(q_prev, q, g, k0, k1)
+        else:
+            k0, k1 = c * n_ee_listed // chunks, (c + 1) * n_ee_listed // chunks
+            found[chunks + c] = _activate_ee(q_prev, q, g, k0, k1, n_vt_listed)
+    active, active_ref, active_lambda = sc.active, sc.active_ref, sc.active_lambda
+    n = 0
+    n_vt = 0
+    for j in range(2 * chunks):
+        if j < chunks:
+            row = j * n_vt_listed // chunks
+        else:
+            row = n_vt_listed + (j - chunks) * n_ee_listed // chunks
+        for r in range(row, row + found[j]):  # r >= n: moving rows down in order is safe
+            active[n] = active[r]
+            for d in range(3):
+                active_ref[n, d] = active_ref[r, d]
+            active_lambda[n] = 0.0
+            n += 1
+        if j == chunks - 1:
+            n_vt = n
     return n_vt, n
 
 
