@@ -1459,7 +1459,7 @@ def _activate_vt(q_prev, q, g, k0, k1) -> int:
 def _activate_ee(q_prev, q, g, k0, k1, row0) -> int:
     """The same for the listed edge-edge pairs k0 <= k < k1, into rows row0 + k0, ... (entries
     -1 - k)."""
-    thickness_, dev, _, edges, rest_q, _, _, _, _, ee_pairs, ee_distance, ee_rest_close = g[:12]
+    thickness_, dev, _, edges, rest_q, qb, _, _, _, ee_pairs, ee_distance, ee_rest_close = g[:12]
     active, active_ref = g[12], g[13]
     thickness = thickness_[0]
     n = row0 + k0
@@ -1470,7 +1470,7 @@ def _activate_ee(q_prev, q, g, k0, k1, row0) -> int:
         a0, a1, b0, b1 = edges[e, 0], edges[e, 1], edges[f, 0], edges[f, 1]
         if ee_distance[k] - max(dev[a0], dev[a1]) - max(dev[b0], dev[b1]) >= thickness:
             continue
-        if _stays_apart(q_prev, q, g[5], False, a0, a1, b0, b1, ee_distance[k], thickness):
+        if _stays_apart(q_prev, q, qb, False, a0, a1, b0, b1, ee_distance[k], thickness):
             continue
         if ee_rest_close[k] == _UNKNOWN:
             ee_rest_close[k] = _ee_distance(rest_q, a0, a1, b0, b1) < thickness
@@ -1502,7 +1502,7 @@ the same active pairs in the same order on any number of threads)."""
 
 
 @njit(cache=True, parallel=True)
-def _activate(q_prev, q, sc) -> int:
+def _activate(q_prev, q, sc) -> tuple[int, int]:
     """Collect the pairs that may be closer than thickness this substep and their reference normal
     from the start positions. Returns (vertex-triangle entries, all entries): edge-edge entries follow
     the vertex-triangle ones and hold -1 - (index of the edge-edge pair).
@@ -1516,6 +1516,7 @@ def _activate(q_prev, q, sc) -> int:
     g = _activate_arrays(sc)
     n_vt_listed, n_ee_listed = sc.counts[_VT_COUNT], sc.counts[_EE_COUNT]
     chunks = _ACTIVATE_CHUNKS
+    first = np.zeros(2 * chunks, np.int64)  # each chunk's first row, and how many it found
     found = np.zeros(2 * chunks, np.int64)
     # Task 2c tests chunk c of the vertex-triangle list, task 2c + 1 that of the edge-edge list:
     # the threads' contiguous shares of the tasks then hold as many of each.
@@ -1524,19 +1525,17 @@ def _activate(q_prev, q, sc) -> int:
         c = j // 2
         if j % 2 == 0:
             k0, k1 = c * n_vt_listed // chunks, (c + 1) * n_vt_listed // chunks
+            first[c] = k0
             found[c] = _activate_vt(q_prev, q, g, k0, k1)
         else:
             k0, k1 = c * n_ee_listed // chunks, (c + 1) * n_ee_listed // chunks
+            first[chunks + c] = n_vt_listed + k0
             found[chunks + c] = _activate_ee(q_prev, q, g, k0, k1, n_vt_listed)
     active, active_ref, active_lambda = sc.active, sc.active_ref, sc.active_lambda
     n = 0
     n_vt = 0
     for j in range(2 * chunks):
-        if j < chunks:
-            row = j * n_vt_listed // chunks
-        else:
-            row = n_vt_listed + (j - chunks) * n_ee_listed // chunks
-        for r in range(row, row + found[j]):  # r >= n: moving rows down in order is safe
+        for r in range(first[j], first[j] + found[j]):  # r >= n: moving rows down in order is safe
             active[n] = active[r]
             for d in range(3):
                 active_ref[n, d] = active_ref[r, d]
