@@ -671,7 +671,26 @@ def _grid_arrays(sc):
 _BUILD_CHUNKS = 64
 """The buckets are split into this many chunks of about equal entry counts, searched in parallel;
 each writes its pairs into its own slice of the pair buffers (sized by its share of the entries),
-and the slices are then packed in chunk order, so the lists do not depend on the thread count."""
+and the slices are then packed in chunk order, so the lists do not depend on the thread count.
+A power of two (see `_spread`)."""
+
+
+@njit(cache=True, inline="always")
+def _spread(i, count):
+    """The chunk that index i of a parallel loop over count chunks (a power of two) works on: i with
+    its bits reversed. Numba hands each thread one contiguous range of a loop's indices, and the
+    chunks of a list in order are regions of the cloth, whose work differs widely (a crumpled
+    part against a flat one); reversed, the indices of each range take chunks from all over the
+    list (on two threads one takes the even chunks, the other the odd ones). Measured on the pile
+    at 64 x 64, frame 30, two threads: the pair search 0.81-0.84 of the time with the chunks in
+    order, whose first half held 63 % of the work."""
+    r = np.int64(0)
+    bit = np.int64(1)
+    while bit < count:
+        r = (r << 1) | (i & 1)
+        i >>= 1
+        bit <<= 1
+    return r
 
 
 @njit(cache=True)
@@ -904,7 +923,8 @@ def _build_lists(sc):
     found_vt = np.zeros(_BUILD_CHUNKS, np.int64)
     found_ee = np.zeros(_BUILD_CHUNKS, np.int64)
     g = _grid_arrays(sc)
-    for c in prange(_BUILD_CHUNKS):
+    for i in prange(_BUILD_CHUNKS):
+        c = _spread(np.int64(i), _BUILD_CHUNKS)  # not a prange index (see clothsim.kernel_cache)
         found_vt[c], found_ee[c] = _bucket_pairs(
             g, order, bucket[c], bucket[c + 1], slot_vt[c], slot_vt[c + 1], slot_ee[c], slot_ee[c + 1]
         )
@@ -1498,7 +1518,7 @@ def _activate_ee(q_prev, q, g, k0, k1, row0) -> int:
 
 _ACTIVATE_CHUNKS = 32
 """`_activate` tests each kind of listed pair in this many chunks, in parallel (a fixed split, so
-the same active pairs in the same order on any number of threads)."""
+the same active pairs in the same order on any number of threads). A power of two (`_spread`)."""
 
 
 @njit(cache=True, parallel=True)
@@ -1518,11 +1538,12 @@ def _activate(q_prev, q, sc) -> tuple[int, int]:
     chunks = _ACTIVATE_CHUNKS
     first = np.zeros(2 * chunks, np.int64)  # each chunk's first row, and how many it found
     found = np.zeros(2 * chunks, np.int64)
-    # Task 2c tests chunk c of the vertex-triangle list, task 2c + 1 that of the edge-edge list:
-    # the threads' contiguous shares of the tasks then hold as many of each.
+    # Task 2i tests a chunk of the vertex-triangle list, task 2i + 1 the same chunk of the edge-edge
+    # list: the threads' contiguous shares of the tasks then hold as many of each, and the chunks
+    # from all over the lists (`_spread`).
     for task in prange(2 * chunks):
         j = np.int64(task)  # not a prange index (see clothsim.kernel_cache)
-        c = j // 2
+        c = _spread(j // 2, chunks)
         if j % 2 == 0:
             k0, k1 = c * n_vt_listed // chunks, (c + 1) * n_vt_listed // chunks
             first[c] = k0
