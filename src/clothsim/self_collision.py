@@ -1823,47 +1823,101 @@ def _project_out_of_colliders(q_prev, q, inv_mass, changed, pass_index, sc, stac
                 q[i, 0], q[i, 1], q[i, 2] = y0, y1, y2
 
 
+_FAILSAFE_CHUNKS = 64
+"""The failsafe's first pass looks for the first listed pair it stops short in this many chunks of
+the lists, in parallel (`_first_unsafe`). A power of two (`_spread`)."""
+
+
+@njit(cache=True)
+def _failsafe_arrays(sc):
+    """The arrays that `_next_unsafe` uses, as a plain tuple (see `_grid_arrays`)."""
+    return (
+        sc.thickness,
+        sc.deviation,
+        sc.build_q,
+        sc.tri_indices,
+        sc.edge_indices,
+        sc.vt_pairs,
+        sc.vt_distance,
+        sc.ee_pairs,
+        sc.ee_distance,
+        sc.failsafe_pass,
+    )
+
+
+@njit(cache=True)
+def _next_unsafe(q_prev, q, g, k0, k1, n_vt, p, first):
+    """The first listed pair k0 <= k < k1 (vertex-triangle pairs k < n_vt, then the edge-edge ones)
+    that pass p of the failsafe stops short: pass first tests the pairs that may come within the
+    CCD gap on the paths q_prev -> q, a later pass the pairs of the vertices that the pass before
+    stopped short. Returns (k, the time up to which the pair is safe, its vertices (i0, i1, i2, i3):
+    vertex and triangle or edge and edge), k = k1 when there is none. g: `_failsafe_arrays`."""
+    thickness_, dev, qb, tris, edges, vt_pairs, vt_distance, ee_pairs, ee_distance, changed = g
+    gap = CCD_GAP_FACTOR * thickness_[0]
+    for k in range(k0, k1):
+        # `bound`: the pair's distance at the build less the deviations. (A shared per-pair helper
+        # taking the arrays kept Numba's reference counting on every call, even inlined: the
+        # lecture's run 3x slower.)
+        vertex_triangle = k < n_vt
+        if vertex_triangle:
+            i0, t = vt_pairs[k, 0], vt_pairs[k, 1]
+            i1, i2, i3 = tris[t, 0], tris[t, 1], tris[t, 2]
+            distance = vt_distance[k]
+            bound = distance - dev[i0] - max(dev[i1], dev[i2], dev[i3])
+        else:
+            e, f = ee_pairs[k - n_vt, 0], ee_pairs[k - n_vt, 1]
+            i0, i1, i2, i3 = edges[e, 0], edges[e, 1], edges[f, 0], edges[f, 1]
+            distance = ee_distance[k - n_vt]
+            bound = distance - max(dev[i0], dev[i1]) - max(dev[i2], dev[i3])
+        if p == first:
+            if bound > gap or _stays_apart(q_prev, q, qb, vertex_triangle, i0, i1, i2, i3, distance, gap):
+                continue
+        elif max(changed[i0], changed[i1], changed[i2], changed[i3]) != p - 1:
+            continue
+        safe = _pair_ccd(q_prev, q, vertex_triangle, i0, i1, i2, i3, gap)
+        if safe < 1.0:
+            return k, safe, np.int64(i0), np.int64(i1), np.int64(i2), np.int64(i3)
+    return k1, 1.0, np.int64(0), np.int64(0), np.int64(0), np.int64(0)
+
+
+@njit(cache=True, parallel=True)
+def _first_unsafe(q_prev, q, g, n_vt, n, first) -> int:
+    """`_next_unsafe` of the failsafe's first pass over all n listed pairs, searched in parallel
+    chunks: the first pair it stops short, n when there is none. The pairs before it are left as
+    they are, on any number of threads, so the pass goes on from it one pair after another. Most
+    substeps stop no vertex: the pass is then this search alone."""
+    chunks = _FAILSAFE_CHUNKS
+    found = np.empty(chunks, np.int64)
+    for i in prange(chunks):
+        c = _spread(np.int64(i), chunks)  # not a prange index (see clothsim.kernel_cache)
+        k0, k1 = c * n // chunks, (c + 1) * n // chunks
+        k = _next_unsafe(q_prev, q, g, k0, k1, n_vt, first, first)[0]
+        found[c] = k if k < k1 else n
+    return found.min()
+
+
 @njit(cache=True)
 def _failsafe_passes(q_prev, q, inv_mass, touched, sc, stack, first) -> tuple[bool, int, bool]:
     """Passes first, first + 1, ... of the failsafe (at most FAILSAFE_MAX_PASSES): the first
     tests every listed pair that may come within the CCD gap on the paths q_prev -> q, each later
-    one the pairs of the vertices the pass before stopped short. Returns (whether a pass changed
-    nothing, the last pass, whether any vertex was stopped short)."""
-    gap = CCD_GAP_FACTOR * sc.thickness[0]
-    dev, qb = sc.deviation, sc.build_q
-    tris, edges = sc.tri_indices, sc.edge_indices
-    vt_pairs, vt_distance, ee_pairs, ee_distance = sc.vt_pairs, sc.vt_distance, sc.ee_pairs, sc.ee_distance
-    n_vt, n_ee = sc.counts[_VT_COUNT], sc.counts[_EE_COUNT]
+    one the pairs of the vertices the pass before stopped short (`_next_unsafe`). Returns
+    (whether a pass changed nothing, the last pass, whether any vertex was stopped short)."""
+    g = _failsafe_arrays(sc)
+    n_vt = sc.counts[_VT_COUNT]
+    n = n_vt + sc.counts[_EE_COUNT]
     changed, alpha = sc.failsafe_pass, sc.failsafe_step
     any_change = False
     for p in range(first, first + FAILSAFE_MAX_PASSES):
         change = False
-        # Both kinds of pair in one loop, the vertex-triangle pairs first: (i0, i1, i2, i3) is
-        # (vertex, triangle) or (edge, edge), and `bound` the pair's distance at the build less
-        # the deviations. (A shared per-pair helper taking the arrays instead kept Numba's
-        # reference counting on every call, even inlined: the lecture's run 3x slower.)
-        for k in range(n_vt + n_ee):
-            vertex_triangle = k < n_vt
-            if vertex_triangle:
-                i0, t = vt_pairs[k, 0], vt_pairs[k, 1]
-                i1, i2, i3 = tris[t, 0], tris[t, 1], tris[t, 2]
-                distance = vt_distance[k]
-                bound = distance - dev[i0] - max(dev[i1], dev[i2], dev[i3])
-            else:
-                e, f = ee_pairs[k - n_vt, 0], ee_pairs[k - n_vt, 1]
-                i0, i1, i2, i3 = edges[e, 0], edges[e, 1], edges[f, 0], edges[f, 1]
-                distance = ee_distance[k - n_vt]
-                bound = distance - max(dev[i0], dev[i1]) - max(dev[i2], dev[i3])
-            if p == first:
-                if bound > gap or _stays_apart(q_prev, q, qb, vertex_triangle, i0, i1, i2, i3, distance, gap):
-                    continue
-            elif max(changed[i0], changed[i1], changed[i2], changed[i3]) != p - 1:
-                continue
-            safe = _pair_ccd(q_prev, q, vertex_triangle, i0, i1, i2, i3, gap)
-            if safe < 1.0:
-                beta = CCD_BACKOFF * safe
-                for i in (i0, i1, i2, i3):
-                    change |= _shorten(q, q_prev, inv_mass, alpha, touched, changed, i, beta, p)
+        k = _first_unsafe(q_prev, q, g, n_vt, n, first) if p == first else np.int64(0)
+        while k < n:
+            k, safe, i0, i1, i2, i3 = _next_unsafe(q_prev, q, g, k, n, n_vt, p, first)
+            if k == n:
+                break
+            beta = CCD_BACKOFF * safe
+            for i in (i0, i1, i2, i3):
+                change |= _shorten(q, q_prev, inv_mass, alpha, touched, changed, i, beta, p)
+            k += 1
         if not change:
             return True, p, any_change
         _project_out_of_colliders(q_prev, q, inv_mass, changed, p, sc, stack)
