@@ -169,6 +169,13 @@ _CELL_FACTOR = 1.0
 _UNKNOWN = 2
 """`*_rest_close` value of a pair whose rest distance has not been needed yet."""
 
+_PLANE_MARGIN = 1e-3
+"""`_apply_pairs` skips a pair whose sides are apart along its reference normal by this fraction
+of the thickness more than the thickness: 4 um for cotton, above the rounding of float32
+positions of a metre-sized scene (the skipped pairs are then exactly those the full test skips).
+On the pile at rest it skips 59 % of the active vertex-triangle and 87 % of the edge-edge pairs
+(46 % and 71 % with 1e-2; most of the rest are resting contacts, at the thickness)."""
+
 _AXIS_MARGIN = 1.0 + 1e-9
 """`_axis_apart` rejects a pair only when it is this many times the reach apart along the axis."""
 
@@ -1617,28 +1624,53 @@ def _pair_displacement(q, q_prev, i0, i1, i2, i3, c0, c1, c2, c3, d):
     )
 
 
+@njit(cache=True, inline="always")
+def _height(q, i, ref):
+    """Vertex i's position along the unit vector ref [m]."""
+    return q[i, 0] * ref[0] + q[i, 1] * ref[1] + q[i, 2] * ref[2]
+
+
 @njit(cache=True)
 def _apply_pairs(q, q_prev, inv_mass, touched, sc, n_vt, n_all, friction_pass):
-    """One Gauss-Seidel pass over the active pairs (normal correction), or the friction pass."""
+    """One Gauss-Seidel pass over the active pairs (normal correction), or the friction pass.
+
+    Two tests come before a pair's geometry and skip exactly the pairs it would skip: the friction
+    pass passes over the pairs that no normal pass corrected (most of them), and a normal pass over
+    those whose sides are farther apart along the pair's reference normal than the thickness (by
+    _PLANE_MARGIN more, for the rounding of float32 positions): every point of the one side is
+    then that far above every point of the other, so the vertex is above its triangle by more
+    than the thickness wherever it projects into it, and the edges' closest points are farther
+    apart than it on the reference side."""
     thickness = sc.thickness[0]
+    clear = thickness * (1.0 + _PLANE_MARGIN)
     mu = sc.friction[0]
     tris, edges = sc.tri_indices, sc.edge_indices
     vt_pairs, ee_pairs = sc.vt_pairs, sc.ee_pairs
     active, active_ref, active_lambda = sc.active, sc.active_ref, sc.active_lambda
     corrections = 0
     for j in range(n_all):
+        if friction_pass and active_lambda[j] <= 0.0:
+            continue
         k = active[j]
         ref = active_ref[j]
-        if j < n_vt:
+        vertex_triangle = j < n_vt
+        if vertex_triangle:
             tri = vt_pairs[k, 1]
             i0, i1, i2, i3 = vt_pairs[k, 0], tris[tri, 0], tris[tri, 1], tris[tri, 2]
+        else:
+            e, f = ee_pairs[-1 - k, 0], ee_pairs[-1 - k, 1]
+            i0, i1, i2, i3 = edges[e, 0], edges[e, 1], edges[f, 0], edges[f, 1]
+        if not friction_pass:
+            h0, h1 = _height(q, i0, ref), _height(q, i1, ref)
+            h2, h3 = _height(q, i2, ref), _height(q, i3, ref)
+            if (h0 - max(h1, h2, h3) if vertex_triangle else min(h0, h1) - max(h2, h3)) >= clear:
+                continue
+        if vertex_triangle:
             sd, n, wa, wb, wc = _vt_geometry(q, i0, i1, i2, i3, ref)
             if wa < 0.0 or wb < 0.0 or wc < 0.0:
                 continue
             c0, c1, c2, c3 = 1.0, -wa, -wb, -wc
         else:
-            e, f = ee_pairs[-1 - k, 0], ee_pairs[-1 - k, 1]
-            i0, i1, i2, i3 = edges[e, 0], edges[e, 1], edges[f, 0], edges[f, 1]
             sd, n, sa, sb = _ee_geometry(q, i0, i1, i2, i3, ref)
             c0, c1, c2, c3 = 1.0 - sa, sa, sb - 1.0, -sb
         w0, w1, w2, w3 = inv_mass[i0], inv_mass[i1], inv_mass[i2], inv_mass[i3]
@@ -1660,8 +1692,6 @@ def _apply_pairs(q, q_prev, inv_mass, touched, sc, n_vt, n_all, friction_pass):
             corrections += 1
             continue
         lam = active_lambda[j]
-        if lam <= 0.0:
-            continue
         # Coulomb friction on the relative displacement of the substep (as in clothsim.contact),
         # distributed like the normal correction (Macklin et al. 2014, section 6.1).
         r0 = _pair_displacement(q, q_prev, i0, i1, i2, i3, c0, c1, c2, c3, 0)
