@@ -8,6 +8,7 @@ import math
 from dataclasses import replace
 from pathlib import Path
 
+import numba
 import numpy as np
 import pytest
 
@@ -27,6 +28,7 @@ from clothsim.self_collision import (
     SelfCollision,
     _build_lists,
     _ee_apart,
+    _spread,
     _triangles_apart,
     _vt_apart,
     _within_skins,
@@ -556,6 +558,36 @@ def test_self_collision_is_deterministic(tmp_path):
         finals.append(sim.positions)
         assert sim.solver.self_collision.stats["contact_corrections"] > 0
     assert np.array_equal(finals[0], finals[1])
+
+
+def test_self_collision_does_not_depend_on_the_thread_count(tmp_path):
+    """The pair search, the activation and the failsafe's first pass run in fixed chunks of the
+    lists that are joined, or searched for their first hit, in list order: the pile gives the same
+    bits on one thread as on several (parallel launches forced in both runs)."""
+    threads = numba.get_num_threads()
+    finals = []
+    try:
+        for n in (1, max(2, threads)):
+            numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
+            sim = clothsim.Simulation(_pile(tmp_path, 24, duration=0.8))
+            sim.solver.launch.forced = True
+            for _ in range(sim.frame_count):
+                sim.step_frame()
+            stats = sim.solver.self_collision.stats
+            assert stats["rebuilds"] > 0 and stats["contact_corrections"] > 0
+            finals.append((sim.positions.tobytes(), sim.velocities.tobytes(), stats))
+    finally:
+        numba.set_num_threads(threads)
+    assert finals[0] == finals[1]
+
+
+@pytest.mark.parametrize("count", [2, 32, 64])
+def test_spread_deals_every_chunk_once_and_each_thread_chunks_from_all_over(count):
+    """`_spread` is a permutation of the chunks; the first half of the loop's indices (one
+    thread's share of two) takes every other chunk, so both halves of the list."""
+    order = [_spread(np.int64(i), count) for i in range(count)]
+    assert sorted(order) == list(range(count))
+    assert sorted(order[: count // 2]) == list(range(0, count, 2))
 
 
 def test_pair_buffers_grow_on_demand(tmp_path):
