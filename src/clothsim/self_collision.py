@@ -172,7 +172,7 @@ _UNKNOWN = 2
 _PLANE_MARGIN = 1e-3
 """`_apply_pairs` skips a pair whose sides are apart along its reference normal by this fraction
 of the thickness more than the thickness: 4 um for cotton, above the rounding of float32
-positions of a metre-sized scene (the skipped pairs are then exactly those the full test skips).
+positions of a metre-sized scene (so the full test, in that rounding, skips each of them too).
 On the pile at rest it skips 59 % of the active vertex-triangle and 87 % of the edge-edge pairs
 (46 % and 71 % with 1e-2; most of the rest are resting contacts, at the thickness)."""
 
@@ -1634,8 +1634,9 @@ def _height(q, i, ref):
 def _apply_pairs(q, q_prev, inv_mass, touched, sc, n_vt, n_all, friction_pass):
     """One Gauss-Seidel pass over the active pairs (normal correction), or the friction pass.
 
-    Two tests come before a pair's geometry and skip exactly the pairs it would skip: the friction
-    pass passes over the pairs that no normal pass corrected (most of them), and a normal pass over
+    Two tests come before a pair's geometry and skip only pairs that the rest of the pass would
+    skip too: the friction pass passes over the pairs that no normal pass corrected (most of
+    them), and a normal pass over
     those whose sides are farther apart along the pair's reference normal than the thickness (by
     _PLANE_MARGIN more, for the rounding of float32 positions): every point of the one side is
     then that far above every point of the other, so the vertex is above its triangle by more
