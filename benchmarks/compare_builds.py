@@ -91,6 +91,13 @@ def scene_for(package, name: str, resolution: int | None):
     path = Path(name) if Path(name).suffix == ".toml" else package.cli.bundled_scene_path(name)
     scene = package.load_scene(path)
     if resolution is not None:
+        if scene.cloth.shape != "grid":
+            print(
+                f"compare_builds: --resolution {resolution}: the cloth of {path} is a "
+                f"{scene.cloth.shape} cloth; --resolution applies to a grid cloth only",
+                file=sys.stderr,
+            )
+            raise SystemExit(2)
         scene = replace(scene, cloth=replace(scene.cloth, resolution=(resolution, resolution)))
     return scene
 
