@@ -1422,8 +1422,9 @@ def _stays_apart(q_prev, q, qb, vertex_triangle, i0, i1, i2, i3, distance, gap) 
 
 
 @njit(cache=True)
-def _activate_arrays(sc):
-    """The arrays that `_activate_vt` and `_activate_ee` use, as a plain tuple (see `_grid_arrays`)."""
+def _pair_arrays(sc):
+    """The arrays that the activation (`_activate_vt`, `_activate_ee`) and the failsafe's search
+    (`_next_unsafe`) use, as a plain tuple (see `_grid_arrays`)."""
     return (
         sc.thickness,
         sc.deviation,
@@ -1439,6 +1440,7 @@ def _activate_arrays(sc):
         sc.ee_rest_close,
         sc.active,
         sc.active_ref,
+        sc.failsafe_pass,
     )
 
 
@@ -1446,7 +1448,7 @@ def _activate_arrays(sc):
 def _activate_vt(q_prev, q, g, k0, k1) -> int:
     """The listed vertex-triangle pairs k0 <= k < k1 that may be closer than thickness this
     substep, with their reference normals from the start positions, into rows k0, k0 + 1, ... of
-    active and active_ref (in list order). Returns how many. g: the `_activate_arrays` tuple."""
+    active and active_ref (in list order). Returns how many. g: the `_pair_arrays` tuple."""
     thickness_, dev, tris, _, rest_q, qb, vt_pairs, vt_distance, vt_rest_close = g[:9]
     active, active_ref = g[12], g[13]
     thickness = thickness_[0]
@@ -1540,7 +1542,7 @@ def _activate(q_prev, q, sc) -> tuple[int, int]:
     threads, against the serial loop it replaced: 0.63 of the time at frame 11 (29 thousand pairs
     listed, 7 thousand active), 0.70-0.79 at frames 30 and 45 (4-6 thousand listed); the whole
     lecture 0.98 (compare_builds, bitwise equal)."""
-    g = _activate_arrays(sc)
+    g = _pair_arrays(sc)
     n_vt_listed, n_ee_listed = sc.counts[_VT_COUNT], sc.counts[_EE_COUNT]
     chunks = _ACTIVATE_CHUNKS
     first = np.zeros(2 * chunks, np.int64)  # each chunk's first row, and how many it found
@@ -1860,30 +1862,14 @@ the lists, in parallel (`_first_unsafe`). A power of two (`_spread`)."""
 
 
 @njit(cache=True)
-def _failsafe_arrays(sc):
-    """The arrays that `_next_unsafe` uses, as a plain tuple (see `_grid_arrays`)."""
-    return (
-        sc.thickness,
-        sc.deviation,
-        sc.build_q,
-        sc.tri_indices,
-        sc.edge_indices,
-        sc.vt_pairs,
-        sc.vt_distance,
-        sc.ee_pairs,
-        sc.ee_distance,
-        sc.failsafe_pass,
-    )
-
-
-@njit(cache=True)
 def _next_unsafe(q_prev, q, g, k0, k1, n_vt, p, first):
     """The first listed pair k0 <= k < k1 (vertex-triangle pairs k < n_vt, then the edge-edge ones)
     that pass p of the failsafe stops short: pass first tests the pairs that may come within the
     CCD gap on the paths q_prev -> q, a later pass the pairs of the vertices that the pass before
     stopped short. Returns (k, the time up to which the pair is safe, its vertices (i0, i1, i2, i3):
-    vertex and triangle or edge and edge), k = k1 when there is none. g: `_failsafe_arrays`."""
-    thickness_, dev, qb, tris, edges, vt_pairs, vt_distance, ee_pairs, ee_distance, changed = g
+    vertex and triangle or edge and edge), k = k1 when there is none. g: `_pair_arrays`."""
+    thickness_, dev, tris, edges, _, qb, vt_pairs, vt_distance, _, ee_pairs, ee_distance = g[:11]
+    changed = g[14]
     gap = CCD_GAP_FACTOR * thickness_[0]
     for k in range(k0, k1):
         # `bound`: the pair's distance at the build less the deviations. (A shared per-pair helper
@@ -1933,7 +1919,7 @@ def _failsafe_passes(q_prev, q, inv_mass, touched, sc, stack, first) -> tuple[bo
     tests every listed pair that may come within the CCD gap on the paths q_prev -> q, each later
     one the pairs of the vertices the pass before stopped short (`_next_unsafe`). Returns
     (whether a pass changed nothing, the last pass, whether any vertex was stopped short)."""
-    g = _failsafe_arrays(sc)
+    g = _pair_arrays(sc)
     n_vt = sc.counts[_VT_COUNT]
     n = n_vt + sc.counts[_EE_COUNT]
     changed, alpha = sc.failsafe_pass, sc.failsafe_step
