@@ -11,11 +11,12 @@ revision against itself first (A/A) to see the noise floor of the scene on the m
     python benchmarks/compare_builds.py HEAD~1                     # the lecture's scene, 60 frames
     python benchmarks/compare_builds.py e049009 --scene pile --frames 30 --threads 1
     python benchmarks/compare_builds.py HEAD --resolution 128      # A/A: the noise floor
+    python benchmarks/compare_builds.py HEAD~1 --start 40 --frames 20   # only the lecture's rest
 
 The revision's sources are unpacked once per commit into `~/.cache/clothsim_ref/sources`, and
 their kernels compiled on the first run (about two minutes) into a kernel cache of their own
-(`~/.cache/clothsim_ref`), from which later runs load them. Frame 0 of each build is stepped
-before the timing starts.
+(`~/.cache/clothsim_ref`), from which later runs load them. Frame 0 of each build (and with --start S,
+frames 1 to S) is stepped before the timing starts, so a run can time one phase of a scene.
 """
 
 from __future__ import annotations
@@ -111,7 +112,11 @@ def main(argv=None) -> None:
     parser.add_argument("--frames", type=int, default=60, help="frames per build (default 60)")
     parser.add_argument("--resolution", type=int, help="grid resolution N (N x N) for a grid cloth")
     parser.add_argument("--threads", type=int, help="Numba threads (default: all)")
+    parser.add_argument("--start", type=int, default=0, help="frames stepped before the timing (default 0)")
     args = parser.parse_args(argv)
+    if args.start < 0:
+        print(f"compare_builds: --start must be 0 or more, not {args.start}", file=sys.stderr)
+        raise SystemExit(2)
     if args.threads:
         numba.set_num_threads(args.threads)
 
@@ -133,7 +138,8 @@ def main(argv=None) -> None:
         raise SystemExit(2) from None
     sims = list(builds.values())
     for sim in sims:  # compiles, or loads the kernel caches
-        sim.step_frame()
+        for _ in range(1 + args.start):
+            sim.step_frame()
     if sims[0].substeps != sims[1].substeps:
         raise SystemExit(f"the builds take {sims[0].substeps} and {sims[1].substeps} substeps per frame")
     wall = [0.0, 0.0]
@@ -154,7 +160,9 @@ def main(argv=None) -> None:
         equal_frames += bool(np.array_equal(sims[0].positions, sims[1].positions))
 
     timed = args.frames - 1
-    print(f"{args.scene}, {timed} frames timed per build, {numba.get_num_threads()} threads:")
+    done = 1 + args.start  # frames stepped before the timing
+    threads = numba.get_num_threads()
+    print(f"{args.scene}, frames {done + 1}-{done + timed} timed per build, {threads} threads:")
     for (name, sim), seconds in zip(builds.items(), wall, strict=True):
         rebuilds = sim.solver.self_collision.stats["rebuilds"]
         print(f"  {name:>14}: {1e3 * seconds / timed:9.2f} ms/frame, {rebuilds} list rebuilds")
