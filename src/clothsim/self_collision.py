@@ -993,25 +993,17 @@ def _within_skins(q_prev, q, sc) -> bool:
     return within
 
 
-@njit(cache=True, inline="always")
-def _box_overlaps(lo, hi, k, box) -> bool:
-    """Whether item k's box overlaps box (lo x, y, z, hi x, y, z)."""
-    return not (
-        lo[k, 0] > box[3]
-        or lo[k, 1] > box[4]
-        or lo[k, 2] > box[5]
-        or box[0] > hi[k, 0]
-        or box[1] > hi[k, 1]
-        or box[2] > hi[k, 2]
-    )
-
-
 @njit(cache=True)
-def _near_triangles(sc, box, moved_box, near) -> int:
+def _near_triangles(sc, box, moved_box, moved_hit, near) -> int:
     """The triangles whose boxes overlap box (lo x, y, z, hi x, y, z), into near; returns how
     many. Those that the grid holds by their current boxes are taken from the buckets of the cells
-    that the box overlaps, the moved ones (`moved_tris`, their boxes in moved_box: rows lo x, y,
-    z, hi x, y, z) are each tested."""
+    that the box overlaps, in the order first met, the moved ones (`moved_tris`, their boxes in
+    moved_box: rows lo x, y, z, hi x, y, z) are each tested, into the scratch moved_hit, and follow
+    in their order.
+
+    Each step is a loop of its own, so that the loads of the boxes do not wait on a branch per
+    triangle and the test of the moved ones compiles to SIMD: first every triangle of the cells,
+    once, then the test of their boxes, which keeps those that overlap in place."""
     lo, hi, flags = sc.item_lo, sc.item_hi, sc.item_flags
     cell_start, ent = sc.cell_start, sc.cell_entries
     t0 = sc.build_q.shape[0] + sc.edge_indices.shape[0]
@@ -1027,32 +1019,49 @@ def _near_triangles(sc, box, moved_box, near) -> int:
                     t = ent[r, 0]
                     if ent[r, 1] != key or flags[t0 + t] & (_MOVED_BOX | _SEEN):
                         continue
-                    if _box_overlaps(lo, hi, t0 + t, box):
-                        flags[t0 + t] |= _SEEN
-                        near[n] = t
-                        n += 1
+                    flags[t0 + t] |= _SEEN
+                    near[n] = t
+                    n += 1
+    x_lo, y_lo, z_lo, x_hi, y_hi, z_hi = box[0], box[1], box[2], box[3], box[4], box[5]
+    kept = 0
     for r in range(n):
-        flags[t0 + near[r]] &= ~_SEEN
-    moved = sc.moved_tris
-    x_lo, y_lo, z_lo, x_hi, y_hi, z_hi = (
-        moved_box[0],
-        moved_box[1],
-        moved_box[2],
-        moved_box[3],
-        moved_box[4],
-        moved_box[5],
-    )
-    for m in range(sc.counts[_MOVED]):
-        near[n] = moved[m]
-        n += (
-            (not x_lo[m] > box[3])
-            & (not y_lo[m] > box[4])
-            & (not z_lo[m] > box[5])
-            & (not box[0] > x_hi[m])
-            & (not box[1] > y_hi[m])
-            & (not box[2] > z_hi[m])
+        t = near[r]
+        flags[t0 + t] &= ~_SEEN
+        k = t0 + t
+        near[kept] = t
+        kept += (
+            (not lo[k, 0] > x_hi)
+            & (not lo[k, 1] > y_hi)
+            & (not lo[k, 2] > z_hi)
+            & (not x_lo > hi[k, 0])
+            & (not y_lo > hi[k, 1])
+            & (not z_lo > hi[k, 2])
         )
+    n = kept
+    moved = sc.moved_tris
+    count = sc.counts[_MOVED]
+    _boxes_hit(moved_box, x_lo, y_lo, z_lo, x_hi, y_hi, z_hi, moved_hit, count)
+    for m in range(count):
+        if moved_hit[m]:
+            near[n] = moved[m]
+            n += 1
     return n
+
+
+@njit(cache=True, inline="always")
+def _boxes_hit(boxes, x_lo, y_lo, z_lo, x_hi, y_hi, z_hi, hit, count):
+    """hit[m] = whether box m of boxes (rows lo x, y, z, hi x, y, z) overlaps the box x_lo ...
+    z_hi, for m < count (a loop with no branch: SIMD)."""
+    a0, a1, a2, b0, b1, b2 = boxes[0], boxes[1], boxes[2], boxes[3], boxes[4], boxes[5]
+    for m in range(count):
+        hit[m] = (
+            (not a0[m] > x_hi)
+            & (not a1[m] > y_hi)
+            & (not a2[m] > z_hi)
+            & (not x_lo > b0[m])
+            & (not y_lo > b1[m])
+            & (not z_lo > b2[m])
+        )
 
 
 @njit(cache=True, inline="always")
@@ -1166,6 +1175,26 @@ def _put_pair(pairs, distance, rest_close, n, i, j, d) -> bool:
     return True
 
 
+@njit(cache=True, inline="always")
+def _overlapping(lo, hi, k, boxes, count, hit) -> int:
+    """The columns j < count of boxes (rows lo x, y, z, hi x, y, z) that overlap item k's box,
+    into hit in order; returns how many (a loop with no branch per box)."""
+    ax, ay, az, bx, by, bz = lo[k, 0], lo[k, 1], lo[k, 2], hi[k, 0], hi[k, 1], hi[k, 2]
+    x_lo, y_lo, z_lo, x_hi, y_hi, z_hi = boxes[0], boxes[1], boxes[2], boxes[3], boxes[4], boxes[5]
+    n = 0
+    for j in range(count):
+        hit[n] = j
+        n += (
+            (not ax > x_hi[j])
+            & (not ay > y_hi[j])
+            & (not az > z_hi[j])
+            & (not x_lo[j] > bx)
+            & (not y_lo[j] > by)
+            & (not z_lo[j] > bz)
+        )
+    return n
+
+
 @njit(cache=True)
 def _search_refreshed(sc, n_v, n) -> bool:
     """The search of `_refresh_lists` for its items sc.refresh_items[:n] (flagged _REFRESHED), the
@@ -1184,22 +1213,24 @@ def _search_refreshed(sc, n_v, n) -> bool:
     thickness = sc.thickness[0]
     v_count = qb.shape[0]
     t0 = v_count + edges.shape[0]
+    # Drop the pairs of refreshed items, keeping the order of the others (each row is copied
+    # down and kept by its count, without a branch per pair: n <= k, so no row is overwritten
+    # before it is read).
     n_vt = 0
     for k in range(counts[_VT_COUNT]):
-        if flags[vt_pairs[k, 0]] & _REFRESHED or flags[t0 + vt_pairs[k, 1]] & _REFRESHED:
-            continue
-        vt_pairs[n_vt, 0], vt_pairs[n_vt, 1] = vt_pairs[k, 0], vt_pairs[k, 1]
+        v, t = vt_pairs[k, 0], vt_pairs[k, 1]
+        vt_pairs[n_vt, 0], vt_pairs[n_vt, 1] = v, t
         vt_distance[n_vt], vt_rest_close[n_vt] = vt_distance[k], vt_rest_close[k]
-        n_vt += 1
+        n_vt += ((flags[v] | flags[t0 + t]) & _REFRESHED) == 0
     n_ee = 0
     for k in range(counts[_EE_COUNT]):
-        if flags[v_count + ee_pairs[k, 0]] & _REFRESHED or flags[v_count + ee_pairs[k, 1]] & _REFRESHED:
-            continue
-        ee_pairs[n_ee, 0], ee_pairs[n_ee, 1] = ee_pairs[k, 0], ee_pairs[k, 1]
+        e, f = ee_pairs[k, 0], ee_pairs[k, 1]
+        ee_pairs[n_ee, 0], ee_pairs[n_ee, 1] = e, f
         ee_distance[n_ee], ee_rest_close[n_ee] = ee_distance[k], ee_rest_close[k]
-        n_ee += 1
+        n_ee += ((flags[v_count + e] | flags[v_count + f]) & _REFRESHED) == 0
     near = sc.near_tris
     moved_box = np.empty((6, counts[_MOVED]))
+    moved_hit = np.empty(counts[_MOVED], np.bool_)
     for m in range(counts[_MOVED]):
         for d in range(3):
             moved_box[d, m] = lo[t0 + sc.moved_tris[m], d]
@@ -1210,8 +1241,16 @@ def _search_refreshed(sc, n_v, n) -> bool:
         degree = max(degree, start[items[r] + 1] - start[items[r]])
     mine = np.empty(degree + 1, np.int64)
     box = np.empty(6)
-    near_box = np.empty((6, 256))  # grown when more triangles are near
-    hit = np.empty(256, np.int64)
+    # The near triangles, and the edges and the vertices that they own, with their boxes
+    # (structure of arrays, grown when more are near): each item is tested against the boxes of
+    # the kind it pairs with, with unit strides and no branch per box. An item overlaps nothing
+    # that a triangle owns unless it overlaps the triangle, whose box holds the owned items'.
+    near_box = np.empty((6, 256))
+    near_edges = np.empty(3 * 256, np.int64)
+    edge_box = np.empty((6, 3 * 256))
+    near_vertices = np.empty(3 * 256, np.int64)
+    vertex_box = np.empty((6, 3 * 256))
+    hit = np.empty(3 * 256, np.int64)
     full = False
     for r in range(n_v):
         i = items[r]
@@ -1231,93 +1270,88 @@ def _search_refreshed(sc, n_v, n) -> bool:
             for d in range(3):
                 box[d] = min(box[d], lo[mine[m], d])
                 box[3 + d] = max(box[3 + d], hi[mine[m], d])
-        found = _near_triangles(sc, box, moved_box, near)
-        if found > hit.shape[0]:
+        found = _near_triangles(sc, box, moved_box, moved_hit, near)
+        if found > near_box.shape[1]:
             near_box = np.empty((6, 2 * found))
-            hit = np.empty(2 * found, np.int64)
+            near_edges = np.empty(6 * found, np.int64)
+            edge_box = np.empty((6, 6 * found))
+            near_vertices = np.empty(6 * found, np.int64)
+            vertex_box = np.empty((6, 6 * found))
+            hit = np.empty(6 * found, np.int64)
+        n_edges = 0
+        n_vertices = 0
         for j in range(found):
+            u = near[j]
             for d in range(3):
-                near_box[d, j] = lo[t0 + near[j], d]
-                near_box[3 + d, j] = hi[t0 + near[j], d]
-        x_lo, y_lo, z_lo, x_hi, y_hi, z_hi = (
-            near_box[0],
-            near_box[1],
-            near_box[2],
-            near_box[3],
-            near_box[4],
-            near_box[5],
-        )
+                near_box[d, j] = lo[t0 + u, d]
+                near_box[3 + d, j] = hi[t0 + u, d]
+            for o in range(3):
+                w = owned[u, o]
+                if w < 0:
+                    break
+                near_vertices[n_vertices] = w
+                for d in range(3):
+                    vertex_box[d, n_vertices] = lo[w, d]
+                    vertex_box[3 + d, n_vertices] = hi[w, d]
+                n_vertices += 1
+            for o in range(3, 6):
+                f = owned[u, o]
+                if f < 0:
+                    break
+                near_edges[n_edges] = f
+                for d in range(3):
+                    edge_box[d, n_edges] = lo[v_count + f, d]
+                    edge_box[3 + d, n_edges] = hi[v_count + f, d]
+                n_edges += 1
         for m in range(n_mine):
             k = mine[m]
-            # The near triangles whose boxes overlap item k's (without a branch per triangle); k
-            # overlaps nothing that the others own, whose boxes theirs hold.
-            ax, ay, az, bx, by, bz = lo[k, 0], lo[k, 1], lo[k, 2], hi[k, 0], hi[k, 1], hi[k, 2]
-            n_hit = 0
-            for j in range(found):
-                hit[n_hit] = j
-                n_hit += (
-                    (not ax > x_hi[j])
-                    & (not ay > y_hi[j])
-                    & (not az > z_hi[j])
-                    & (not x_lo[j] > bx)
-                    & (not y_lo[j] > by)
-                    & (not z_lo[j] > bz)
-                )
-            for h in range(n_hit):
-                u = near[hit[h]]
-                ku = t0 + u
-                if k < v_count:  # vertex k against triangle u
+            if k < v_count:  # vertex k against the near triangles
+                n_hit = _overlapping(lo, hi, k, near_box, found, hit)
+                for h in range(n_hit):
+                    u = near[hit[h]]
                     a, b, c = tris[u, 0], tris[u, 1], tris[u, 2]
                     if k == a or k == b or k == c:
                         continue
-                    d = _vt_listed_distance(qb, center, skin, thickness, k, ku, a, b, c)
+                    d = _vt_listed_distance(qb, center, skin, thickness, k, t0 + u, a, b, c)
                     if d == math.inf:
                         continue
                     full = not _put_pair(vt_pairs, vt_distance, vt_rest_close, n_vt, k, u, d)
                     n_vt += 1
-                elif k < t0:  # edge k - V against the edges triangle u owns
-                    e = k - v_count
-                    a0, a1 = edges[e, 0], edges[e, 1]
-                    for o in range(3, 6):
-                        f = owned[u, o]
-                        if f < 0:
-                            break
-                        if flags[v_count + f] & _REFRESHED and f < e:
-                            continue
-                        b0, b1 = edges[f, 0], edges[f, 1]
-                        if b0 == a0 or b0 == a1 or b1 == a0 or b1 == a1:
-                            continue
-                        if not _boxes_overlap(lo, hi, k, v_count + f):
-                            continue
-                        d = _ee_listed_distance(qb, center, skin, thickness, k, v_count + f, a0, a1, b0, b1)
-                        if d == math.inf:
-                            continue
-                        full = not _put_pair(
-                            ee_pairs, ee_distance, ee_rest_close, n_ee, min(e, f), max(e, f), d
-                        )
-                        n_ee += 1
-                        if full:
-                            break
-                else:  # the vertices triangle u owns against triangle k - V - E
-                    t = k - t0
-                    a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
-                    for o in range(3):
-                        w = owned[u, o]
-                        if w < 0:
-                            break
-                        if flags[w] & _REFRESHED or w == a or w == b or w == c:
-                            continue
-                        if not _boxes_overlap(lo, hi, w, k):
-                            continue
-                        d = _vt_listed_distance(qb, center, skin, thickness, w, k, a, b, c)
-                        if d == math.inf:
-                            continue
-                        full = not _put_pair(vt_pairs, vt_distance, vt_rest_close, n_vt, w, t, d)
-                        n_vt += 1
-                        if full:
-                            break
-                if full:
-                    break
+                    if full:
+                        break
+            elif k < t0:  # edge k - V against the edges the near triangles own
+                e = k - v_count
+                a0, a1 = edges[e, 0], edges[e, 1]
+                n_hit = _overlapping(lo, hi, k, edge_box, n_edges, hit)
+                for h in range(n_hit):
+                    f = near_edges[hit[h]]
+                    if flags[v_count + f] & _REFRESHED and f < e:
+                        continue
+                    b0, b1 = edges[f, 0], edges[f, 1]
+                    if b0 == a0 or b0 == a1 or b1 == a0 or b1 == a1:
+                        continue
+                    d = _ee_listed_distance(qb, center, skin, thickness, k, v_count + f, a0, a1, b0, b1)
+                    if d == math.inf:
+                        continue
+                    full = not _put_pair(ee_pairs, ee_distance, ee_rest_close, n_ee, min(e, f), max(e, f), d)
+                    n_ee += 1
+                    if full:
+                        break
+            else:  # the vertices the near triangles own against triangle k - V - E
+                t = k - t0
+                a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
+                n_hit = _overlapping(lo, hi, k, vertex_box, n_vertices, hit)
+                for h in range(n_hit):
+                    w = near_vertices[hit[h]]
+                    if flags[w] & _REFRESHED or w == a or w == b or w == c:
+                        continue
+                    d = _vt_listed_distance(qb, center, skin, thickness, w, k, a, b, c)
+                    if d == math.inf:
+                        continue
+                    full = not _put_pair(vt_pairs, vt_distance, vt_rest_close, n_vt, w, t, d)
+                    n_vt += 1
+                    if full:
+                        break
             if full:
                 break
         if full:
