@@ -554,12 +554,22 @@ def _grid_pass(sc, inv_cell, fill) -> int:
 
 
 @njit(cache=True, inline="always")
-def _boxes_overlap(lo, hi, i, j) -> bool:
-    """Whether the boxes of items i and j overlap."""
-    for d in range(3):
-        if lo[i, d] > hi[j, d] or lo[j, d] > hi[i, d]:
-            return False
-    return True
+def _overlapping_pairs(lo, hi, pairs, count, first, second) -> int:
+    """Keep, in order, the pairs (i, j) of pairs[:, :count] whose items first + i and second + j
+    have overlapping boxes; returns how many are kept (a loop with no branch per pair)."""
+    kept = 0
+    for r in range(count):
+        i, j = first + pairs[0, r], second + pairs[1, r]
+        pairs[0, kept], pairs[1, kept] = pairs[0, r], pairs[1, r]
+        kept += (
+            (not lo[i, 0] > hi[j, 0])
+            & (not lo[i, 1] > hi[j, 1])
+            & (not lo[i, 2] > hi[j, 2])
+            & (not lo[j, 0] > hi[i, 0])
+            & (not lo[j, 1] > hi[i, 1])
+            & (not lo[j, 2] > hi[i, 2])
+        )
+    return kept
 
 
 @njit(cache=True, inline="always")
@@ -725,6 +735,9 @@ def _bucket_pairs(g, order, p0, p1, vt0, vt1, ee0, ee1) -> tuple[int, int]:
     key = np.empty(largest, np.int64)
     box = np.empty((6, largest))
     partner = np.empty(largest, np.int64)
+    # Candidate item pairs of one triangle and its partners: (vertex, triangle) and (edge, edge).
+    vt_cand = np.empty((2, 6 * largest), np.int64)
+    ee_cand = np.empty((2, 9 * largest), np.int64)
     n_vt = vt0
     n_ee = ee0
     for p in range(p0, p1):
@@ -771,6 +784,14 @@ def _bucket_pairs(g, order, p0, p1, vt0, vt1, ee0, ee1) -> tuple[int, int]:
                             & (not y_lo[i2] > by)
                             & (not z_lo[i2] > bz)
                         )
+                    # The candidate item pairs of t1 and its partners, in the order in which
+                    # they are listed, then their boxes tested in one loop (no branch per pair),
+                    # then the pairs whose boxes overlap tested one by one. Measured against a
+                    # branch per candidate (its box test, then its distance), a rebuild of the
+                    # lecture at 64 x 64 on one thread, the same lists: 8.7-9.1 ms against 11.4
+                    # at frame 30, 16.8-17.1 against 19.8-20.6 at frame 12.
+                    n_vc = 0
+                    n_ec = 0
                     for f2 in range(found):
                         t2 = tri[partner[f2]]
                         if not _share_vertex(tris, t1, t2) and _triangles_apart(
@@ -781,22 +802,13 @@ def _bucket_pairs(g, order, p0, p1, vt0, vt1, ee0, ee1) -> tuple[int, int]:
                         for side in range(2):
                             ta, tb = (t1, t2) if side == 0 else (t2, t1)
                             a, b, c = tris[tb, 0], tris[tb, 1], tris[tb, 2]
-                            kb = t0 + tb
                             for o in range(3):
                                 v = owned[ta, o]
                                 if v < 0:
                                     break
-                                if v == a or v == b or v == c or not _boxes_overlap(lo, hi, v, kb):
-                                    continue
-                                d = _vt_listed_distance(qb, center, skin, thickness, v, kb, a, b, c)
-                                if d == math.inf:
-                                    continue
-                                if n_vt < vt1:
-                                    vt_pairs[n_vt, 0] = v
-                                    vt_pairs[n_vt, 1] = tb
-                                    vt_distance[n_vt] = d
-                                    vt_rest_close[n_vt] = _UNKNOWN
-                                n_vt += 1
+                                vt_cand[0, n_vc] = v
+                                vt_cand[1, n_vc] = tb
+                                n_vc += (v != a) & (v != b) & (v != c)
                         # The edges of one against the edges of the other. No test of bounding
                         # spheres, for either kind of pair: of the pairs the boxes leave, they
                         # rejected almost no edge pair (the lecture at 64 x 64, frame 30: 53 of 54
@@ -813,20 +825,37 @@ def _bucket_pairs(g, order, p0, p1, vt0, vt1, ee0, ee1) -> tuple[int, int]:
                                 if f < 0:
                                     break
                                 b0, b1 = edges[f, 0], edges[f, 1]
-                                if b0 == a0 or b0 == a1 or b1 == a0 or b1 == a1:
-                                    continue
-                                if not _boxes_overlap(lo, hi, v_count + e, v_count + f):
-                                    continue
-                                ke, kf = v_count + e, v_count + f
-                                d = _ee_listed_distance(qb, center, skin, thickness, ke, kf, a0, a1, b0, b1)
-                                if d == math.inf:
-                                    continue
-                                if n_ee < ee1:
-                                    ee_pairs[n_ee, 0] = min(e, f)
-                                    ee_pairs[n_ee, 1] = max(e, f)
-                                    ee_distance[n_ee] = d
-                                    ee_rest_close[n_ee] = _UNKNOWN
-                                n_ee += 1
+                                ee_cand[0, n_ec] = e
+                                ee_cand[1, n_ec] = f
+                                n_ec += (b0 != a0) & (b0 != a1) & (b1 != a0) & (b1 != a1)
+                    n_vc = _overlapping_pairs(lo, hi, vt_cand, n_vc, 0, t0)
+                    n_ec = _overlapping_pairs(lo, hi, ee_cand, n_ec, v_count, v_count)
+                    for r in range(n_vc):
+                        v, tb = vt_cand[0, r], vt_cand[1, r]
+                        a, b, c = tris[tb, 0], tris[tb, 1], tris[tb, 2]
+                        d = _vt_listed_distance(qb, center, skin, thickness, v, t0 + tb, a, b, c)
+                        if d == math.inf:
+                            continue
+                        if n_vt < vt1:
+                            vt_pairs[n_vt, 0] = v
+                            vt_pairs[n_vt, 1] = tb
+                            vt_distance[n_vt] = d
+                            vt_rest_close[n_vt] = _UNKNOWN
+                        n_vt += 1
+                    for r in range(n_ec):
+                        e, f = ee_cand[0, r], ee_cand[1, r]
+                        a0, a1, b0, b1 = edges[e, 0], edges[e, 1], edges[f, 0], edges[f, 1]
+                        d = _ee_listed_distance(
+                            qb, center, skin, thickness, v_count + e, v_count + f, a0, a1, b0, b1
+                        )
+                        if d == math.inf:
+                            continue
+                        if n_ee < ee1:
+                            ee_pairs[n_ee, 0] = min(e, f)
+                            ee_pairs[n_ee, 1] = max(e, f)
+                            ee_distance[n_ee] = d
+                            ee_rest_close[n_ee] = _UNKNOWN
+                        n_ee += 1
     return n_vt - vt0, n_ee - ee0
 
 
