@@ -32,6 +32,9 @@ from clothsim.self_collision import (
     _triangles_apart,
     _vt_apart,
     _within_skins,
+    cloth_edges,
+    neighbour_pairs,
+    owned_items,
     pair_buffers,
     point_triangle_closest,
     prevent_self_crossing,
@@ -186,6 +189,67 @@ def test_broad_phase_lists_exactly_the_close_pairs(largest_skin):
         assert len(vt) == len(set(vt)) and len(ee) == len(set(ee))
         assert set(vt) == expected_vt
         assert set(ee) == expected_ee
+
+
+def test_neighbour_pairs_are_the_item_pairs_of_triangles_sharing_a_vertex():
+    """`neighbour_pairs` on a small mesh with a fan, against all pairs of triangles tested one by
+    one: each owned vertex of one against the other triangle when it does not hold it, each owned
+    edge of one against each of the other's that shares no vertex with it; each pair once."""
+    topology = grid_cloth((0.3, 0.3), (6, 5), (0.0, 0.0, 0.0))
+    fan = np.array([[0, 1, 7], [0, 7, 6], [0, 6, 12]], np.int32)  # extra triangles around vertex 0
+    tris = np.concatenate([topology.tri_indices, fan]).astype(np.int32)
+    edges = cloth_edges(tris)
+    owned = owned_items(tris, edges, len(topology.rest_q))
+    vt, ee = neighbour_pairs(tris, edges, owned)
+    expected_vt, expected_ee = set(), set()
+    for t1 in range(len(tris)):
+        for t2 in range(t1 + 1, len(tris)):
+            if not set(tris[t1]) & set(tris[t2]):
+                continue
+            for ta, tb in ((t1, t2), (t2, t1)):
+                expected_vt |= {(int(v), tb) for v in owned[ta, :3] if v >= 0 and v not in tris[tb]}
+            for e in owned[t1, 3:]:
+                for f in owned[t2, 3:]:
+                    if e >= 0 and f >= 0 and not set(edges[e]) & set(edges[f]):
+                        expected_ee.add((int(min(e, f)), int(max(e, f))))
+    assert len(vt) == len(expected_vt) and {tuple(p) for p in vt.tolist()} == expected_vt
+    assert len(ee) == len(expected_ee) and {tuple(p) for p in ee.tolist()} == expected_ee
+
+
+def test_rebuilds_that_carry_the_neighbour_bounds_list_exactly_the_close_pairs():
+    """A crumpling cloth rebuilt again and again, each rebuild carrying the neighbour pairs'
+    distance bounds from the one before (not forgotten as in `SelfCollision.search`): every
+    rebuild lists exactly the close pairs (brute force), and the bounds do spare exact tests (some
+    bound is below its pair's true distance, which only a pair skipped on its bound keeps)."""
+    rng = np.random.default_rng(7)
+    topology = grid_cloth((0.3, 0.3), (10, 10), (0.0, 0.0, 0.0))
+    model = build_model(topology, COTTON, dtype=np.float64)
+    sc = SelfCollision(model)
+    q = topology.rest_q.copy()
+    spared = 0
+    for step in range(12):
+        # A slow crumple (the pairs close in over several rebuilds), then a jump (large shifts).
+        scale = 0.04 if step == 8 else 0.002
+        q = q + rng.normal(scale=scale, size=q.shape)
+        sc.arrays.build_q[:] = q
+        sc.arrays.skin[:] = rng.uniform(0.001, 0.004, size=len(q))
+        while True:
+            _build_lists(sc.arrays)
+            if not sc.needs_retry():
+                break
+        a = sc.arrays
+        vt = {(int(v), int(t)) for v, t in a.vt_pairs[: a.counts[0]]}
+        ee = {tuple(sorted((int(e), int(f)))) for e, f in a.ee_pairs[: a.counts[1]]}
+        assert len(vt) == a.counts[0] and len(ee) == a.counts[1]
+        assert (vt, ee) == _brute_force(a, q)
+        n_vt = len(a.neighbour_vt)
+        true_vt = [
+            math.sqrt(point_triangle_closest(*(tuple(q[i]) for i in (v, *a.tri_indices[t])))[0])
+            for v, t in a.neighbour_vt
+        ]
+        assert np.all(a.neighbour_bound[:n_vt] <= np.array(true_vt) + 1e-12)
+        spared += int(np.sum(a.neighbour_bound[:n_vt] < np.array(true_vt) - 1e-9))
+    assert spared > 0
 
 
 # --------------------------------------------------------------------------------------------
@@ -507,6 +571,7 @@ def _searched_anew(a):
         **pair_buffers(8 * a.vt_pairs.shape[0]),
         cell_entries=np.zeros((4 * a.cell_entries.shape[0], 3), np.int64),
     )
+    b.neighbour_bound[:] = -np.inf  # every neighbour pair tested exactly
     _build_lists(b)
     assert not b.counts[3]  # no overflow
     return {tuple(p) for p in b.vt_pairs[: b.counts[0]].tolist()}, {

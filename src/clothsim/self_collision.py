@@ -39,14 +39,20 @@ Broad phase (Ten Minute Physics, "Spatial hashing", with boxes instead of points
 vertices, edges and triangles are padded by half the thickness plus a per-vertex half-skin. Only
 the triangles' boxes are counting-sorted into a hashed grid: every vertex and every edge is owned
 by one triangle that holds it, whose box holds the item's box, so two items whose boxes overlap
-have owners whose boxes overlap. Within each bucket, the pairs of triangles whose boxes overlap are
-taken, each pair in the one bucket that holds the lower corner of the boxes' overlap; two that share
-no vertex are first tested along the axis through their centroids (`_triangles_apart`), and then the
-vertices each owns are tested against the other triangle and the edges each owns against the
-other's edges (their boxes, then a separating axis through their centres, `_axis_apart`, then the
-exact distance); pairs closer than thickness plus both half-skins are listed. The cost is linear in
-the number of primitives, and the buckets are searched in parallel, in chunks whose lists are
-joined in a fixed order (the same lists on any number of threads). The lists are reused over
+have owners whose boxes overlap. Within each bucket, the pairs of triangles whose boxes overlap and
+that share no vertex are taken, each pair in the one bucket that holds the lower corner of the
+boxes' overlap; they are first tested along the axis through their centroids (`_triangles_apart`),
+and then the vertices each owns are tested against the other triangle and the edges each owns
+against the other's edges (their boxes, then a separating axis through their centres,
+`_axis_apart`, then the exact distance); pairs closer than thickness plus both half-skins are
+listed. The item pairs of triangles that share a vertex (the cloth's own neighbours, most of what
+the grid finds in a smooth sheet, of which few are ever within reach) are fixed by the mesh and
+kept in lists of their own (`neighbour_pairs`), each with a lower bound on its distance at the last
+rebuild: a rebuild lowers the bound by how far the pair's vertices have moved since, relative to
+the mean motion, and tests only the pairs whose bound is then within reach (the axis, then the
+exact distance, which become the new bound). The cost is linear in the number of primitives, and
+the buckets and the neighbour lists are searched in parallel, in chunks whose lists are joined in
+a fixed order (the same lists on any number of threads). The lists are reused over
 substeps while no vertex has moved more than its half-skin relative to the cloth's mean motion
 since they were built (a pair's distance is invariant under a common translation and changes by at
 most the two sides' relative displacements, so every pair that can come within `thickness` is
@@ -89,6 +95,7 @@ __all__ = [
     "segment_segment_closest",
     "cloth_edges",
     "owned_items",
+    "neighbour_pairs",
     "pair_buffers",
     "SELF_CONTACT_ITERATIONS",
     "SKIN_MIN_FACTOR",
@@ -263,6 +270,14 @@ class SelfCollisionArrays(NamedTuple):
         moved_tris: the triangles with bit 2 set (counts holds how many), the capacity decides
             when a refresh rebuilds instead, int64.
         near_tris: scratch for the triangles near a box, (T,) int64.
+        neighbour_vt, neighbour_ee: the vertex-triangle and edge-edge pairs (sharing no vertex)
+            that two triangles sharing a vertex own (`neighbour_pairs`): a rebuild tests them from
+            these lists, not from the grid, shapes (N, 2) and (M, 2) int32.
+        neighbour_bound: a lower bound [m] on the distance of each of them (vertex-triangle first)
+            at neighbour_q, -inf where none is known yet, (N + M,) float64; neighbour_listed:
+            scratch of a rebuild, 1 where it lists the pair, (N + M,) uint8.
+        neighbour_q: the positions [m] of the last rebuild, (V, 3) float64; neighbour_shift:
+            scratch, each vertex's displacement since then relative to the mean [m], (V,).
     """
 
     enabled: np.ndarray
@@ -303,6 +318,12 @@ class SelfCollisionArrays(NamedTuple):
     refresh_items: np.ndarray
     moved_tris: np.ndarray
     near_tris: np.ndarray
+    neighbour_vt: np.ndarray
+    neighbour_ee: np.ndarray
+    neighbour_bound: np.ndarray
+    neighbour_listed: np.ndarray
+    neighbour_q: np.ndarray
+    neighbour_shift: np.ndarray
 
 
 # --------------------------------------------------------------------------------------------
@@ -586,26 +607,41 @@ def _axis_apart(m, extent, reach) -> bool:
 
 
 @njit(cache=True, inline="always")
-def _vt_apart(qb, center, v, kt, a, b, c, reach) -> bool:
-    """`_axis_apart` for vertex v and triangle abc (item kt), along the axis from the triangle's
-    centroid to the vertex: the triangle reaches max_k (x_k - centroid) . m towards the vertex.
-    In a flat sheet the vertices and triangles next to one another (the most common pairs that the
-    boxes leave) are apart along it."""
+def _vt_axis(qb, center, v, kt, a, b, c):
+    """The separating axis m of vertex v and triangle abc (item kt), from the triangle's centroid
+    to the vertex, and the extent of `_axis_apart` along it: the triangle reaches
+    max_k (x_k - centroid) . m towards the vertex."""
     g = _row(center, kt)
     m = sub3(_row(qb, v), g)
     extent = max(dot3(sub3(_row(qb, a), g), m), dot3(sub3(_row(qb, b), g), m), dot3(sub3(_row(qb, c), g), m))
+    return m, extent
+
+
+@njit(cache=True, inline="always")
+def _ee_axis(qb, center, ke, kf, a0, a1, b0, b1):
+    """The separating axis m of edges a0-a1 and b0-b1 (items ke and kf), through their midpoints,
+    and the extent of `_axis_apart` along it: each edge reaches half its projection on it."""
+    m = sub3(_row(center, ke), _row(center, kf))
+    extent = 0.5 * (
+        abs(dot3(sub3(_row(qb, a1), _row(qb, a0)), m)) + abs(dot3(sub3(_row(qb, b1), _row(qb, b0)), m))
+    )
+    return m, extent
+
+
+@njit(cache=True, inline="always")
+def _vt_apart(qb, center, v, kt, a, b, c, reach) -> bool:
+    """`_axis_apart` for vertex v and triangle abc (item kt) along `_vt_axis`. In a flat sheet the
+    vertices and triangles next to one another (the most common pairs that the boxes leave) are
+    apart along it."""
+    m, extent = _vt_axis(qb, center, v, kt, a, b, c)
     return _axis_apart(m, extent, reach)
 
 
 @njit(cache=True, inline="always")
 def _ee_apart(qb, center, ke, kf, a0, a1, b0, b1, reach) -> bool:
-    """`_axis_apart` for edges a0-a1 and b0-b1 (items ke and kf), along the axis through their
-    midpoints: each reaches half its projection on it. Parallel edges side by side, the most common
-    pairs that the boxes leave in a flat sheet, are apart along it."""
-    m = sub3(_row(center, ke), _row(center, kf))
-    extent = 0.5 * (
-        abs(dot3(sub3(_row(qb, a1), _row(qb, a0)), m)) + abs(dot3(sub3(_row(qb, b1), _row(qb, b0)), m))
-    )
+    """`_axis_apart` for edges a0-a1 and b0-b1 (items ke and kf) along `_ee_axis`. Parallel edges
+    side by side, the most common pairs that the boxes leave in a flat sheet, are apart along it."""
+    m, extent = _ee_axis(qb, center, ke, kf, a0, a1, b0, b1)
     return _axis_apart(m, extent, reach)
 
 
@@ -733,6 +769,7 @@ def _bucket_pairs(g, order, p0, p1, vt0, vt1, ee0, ee1) -> tuple[int, int]:
         largest = max(largest, cell_start[order[p] + 1] - cell_start[order[p]])
     tri = np.empty(largest, np.int64)
     key = np.empty(largest, np.int64)
+    corner = np.empty((3, largest), np.int64)
     box = np.empty((6, largest))
     partner = np.empty(largest, np.int64)
     # Candidate item pairs of one triangle and its partners: (vertex, triangle) and (edge, edge).
@@ -756,11 +793,14 @@ def _bucket_pairs(g, order, p0, p1, vt0, vt1, ee0, ee1) -> tuple[int, int]:
             t = ent[i, 0]
             tri[row] = t
             key[row] = ent[i, 1]
+            for u in range(3):
+                corner[u, row] = tris[t, u]
             for d in range(3):
                 box[d, row] = lo[t0 + t, d]
                 box[3 + d, row] = hi[t0 + t, d]
             group_fill[ent[i, 2]] += 1
         x_lo, y_lo, z_lo, x_hi, y_hi, z_hi = box[0], box[1], box[2], box[3], box[4], box[5]
+        c0, c1, c2 = corner[0], corner[1], corner[2]
         for m1 in range(8):
             for m2 in range(m1, 8):
                 if m1 | m2 != 7:
@@ -771,12 +811,25 @@ def _bucket_pairs(g, order, p0, p1, vt0, vt1, ee0, ee1) -> tuple[int, int]:
                     ax, ay, az = x_lo[i1], y_lo[i1], z_lo[i1]
                     bx, by, bz = x_hi[i1], y_hi[i1], z_hi[i1]
                     j0 = i1 + 1 if m1 == m2 else group_start[m2]
+                    u0, u1, u2 = c0[i1], c1[i1], c2[i1]
                     found = 0
                     for i2 in range(j0, group_start[m2 + 1]):
-                        # The same cell (not another one in the bucket) and overlapping boxes.
+                        # The same cell (not another one in the bucket), overlapping boxes and no
+                        # vertex in common (the pairs of triangles that share one are the
+                        # neighbour lists').
                         partner[found] = i2
+                        w0, w1, w2 = c0[i2], c1[i2], c2[i2]
                         found += (
                             (key[i2] == k1)
+                            & (u0 != w0)
+                            & (u0 != w1)
+                            & (u0 != w2)
+                            & (u1 != w0)
+                            & (u1 != w1)
+                            & (u1 != w2)
+                            & (u2 != w0)
+                            & (u2 != w1)
+                            & (u2 != w2)
                             & (not ax > x_hi[i2])
                             & (not ay > y_hi[i2])
                             & (not az > z_hi[i2])
@@ -794,21 +847,19 @@ def _bucket_pairs(g, order, p0, p1, vt0, vt1, ee0, ee1) -> tuple[int, int]:
                     n_ec = 0
                     for f2 in range(found):
                         t2 = tri[partner[f2]]
-                        if not _share_vertex(tris, t1, t2) and _triangles_apart(
-                            qb, center, pad, tris, t0, t1, t2
-                        ):
+                        if _triangles_apart(qb, center, pad, tris, t0, t1, t2):
                             continue
-                        # The vertices each triangle owns against the other triangle.
+                        # The vertices each triangle owns against the other triangle (which
+                        # holds none of them, nor an end of an edge of the first).
                         for side in range(2):
                             ta, tb = (t1, t2) if side == 0 else (t2, t1)
-                            a, b, c = tris[tb, 0], tris[tb, 1], tris[tb, 2]
                             for o in range(3):
                                 v = owned[ta, o]
                                 if v < 0:
                                     break
                                 vt_cand[0, n_vc] = v
                                 vt_cand[1, n_vc] = tb
-                                n_vc += (v != a) & (v != b) & (v != c)
+                                n_vc += 1
                         # The edges of one against the edges of the other. No test of bounding
                         # spheres, for either kind of pair: of the pairs the boxes leave, they
                         # rejected almost no edge pair (the lecture at 64 x 64, frame 30: 53 of 54
@@ -819,15 +870,13 @@ def _bucket_pairs(g, order, p0, p1, vt0, vt1, ee0, ee1) -> tuple[int, int]:
                             e = owned[t1, o1]
                             if e < 0:
                                 break
-                            a0, a1 = edges[e, 0], edges[e, 1]
                             for o2 in range(3, 6):
                                 f = owned[t2, o2]
                                 if f < 0:
                                     break
-                                b0, b1 = edges[f, 0], edges[f, 1]
                                 ee_cand[0, n_ec] = e
                                 ee_cand[1, n_ec] = f
-                                n_ec += (b0 != a0) & (b0 != a1) & (b1 != a0) & (b1 != a1)
+                                n_ec += 1
                     n_vc = _overlapping_pairs(lo, hi, vt_cand, n_vc, 0, t0)
                     n_ec = _overlapping_pairs(lo, hi, ee_cand, n_ec, v_count, v_count)
                     for r in range(n_vc):
@@ -904,6 +953,108 @@ def _pack_rows(pairs, distance, rest_close, source, target, count):
         rest_close[target + k] = rest_close[source + k]
 
 
+@njit(cache=True)
+def _neighbour_shifts(sc):
+    """Fill sc.neighbour_shift for a rebuild at sc.build_q: each vertex's displacement from
+    sc.neighbour_q relative to the mean displacement (a common translation changes no distance),
+    in length. A pair's distance at build_q is then at least its distance at neighbour_q less the
+    largest shift of a point of each side (the points of an edge or a triangle move by a convex
+    combination of their corners' displacements)."""
+    qb, nq, shift = sc.build_q, sc.neighbour_q, sc.neighbour_shift
+    v_count = qb.shape[0]
+    m = np.zeros(3)
+    for i in range(v_count):
+        for d in range(3):
+            m[d] += qb[i, d] - nq[i, d]
+    m /= max(v_count, 1)
+    for i in range(v_count):
+        s = 0.0
+        for d in range(3):
+            x = qb[i, d] - nq[i, d] - m[d]
+            s += x * x
+        shift[i] = math.sqrt(s)
+
+
+@njit(cache=True, inline="always")
+def _axis_gap(m, extent):
+    """A lower bound [m] on the distance of two items that `_axis_apart` tests along m with the
+    given extent: the gap between their projections on m, less its rounding (0 when they
+    overlap along m)."""
+    ll = dot3(m, m)
+    gap = ll - extent
+    if not (gap > 0.0 and ll > _TINY):
+        return 0.0
+    return gap / (math.sqrt(ll) * _AXIS_MARGIN)
+
+
+@njit(cache=True)
+def _neighbour_vt(qb, center, t0, tris, skin, thickness, shift, pairs, bound, listed, k0, k1) -> int:
+    """Rows k0 <= k < k1 of the neighbour vertex-triangle pairs at the build positions qb (item
+    centres set there): each pair's lower bound on its distance moves from the last rebuild's
+    positions to qb (less the two sides' largest shifts). A pair whose bound is still beyond its
+    reach (thickness plus the two sides' half-skins, raised by _AXIS_MARGIN against rounding) is
+    not listed; for any other the separating axis of `_vt_apart` gives a new bound, and where
+    that is not beyond reach either, the exact distance, which lists the pair (listed[k] = 1)
+    when it is within reach. In a flat sheet the axis's bound is the exact distance of the
+    nearest neighbours (a vertex across an edge from a triangle, parallel edges side by side).
+    Returns how many are listed."""
+    n = 0
+    for k in range(k0, k1):
+        v, t = pairs[k, 0], pairs[k, 1]
+        a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
+        reach = thickness + skin[v] + max(skin[a], skin[b], skin[c])
+        far = reach * _AXIS_MARGIN
+        low = bound[k] - shift[v] - max(shift[a], shift[b], shift[c])
+        listed[k] = 0
+        if not low > far:
+            m, extent = _vt_axis(qb, center, v, t0 + t, a, b, c)
+            low = _axis_gap(m, extent)
+            if not low > far:
+                low = _vt_distance(qb, v, a, b, c)
+                listed[k] = low < reach
+                n += listed[k]
+        bound[k] = low
+    return n
+
+
+@njit(cache=True)
+def _neighbour_ee(qb, center, v_count, edges, skin, thickness, shift, pairs, bound, listed, k0, k1) -> int:
+    """The same for rows k0 <= k < k1 of the neighbour edge-edge pairs (bound and listed: their
+    rows in the arrays shared with the vertex-triangle pairs, which come first), with the axis of
+    `_ee_apart`."""
+    n = 0
+    for k in range(k0, k1):
+        e, f = pairs[k, 0], pairs[k, 1]
+        a0, a1, b0, b1 = edges[e, 0], edges[e, 1], edges[f, 0], edges[f, 1]
+        reach = thickness + max(skin[a0], skin[a1]) + max(skin[b0], skin[b1])
+        far = reach * _AXIS_MARGIN
+        low = bound[k] - max(shift[a0], shift[a1]) - max(shift[b0], shift[b1])
+        listed[k] = 0
+        if not low > far:
+            m, extent = _ee_axis(qb, center, v_count + e, v_count + f, a0, a1, b0, b1)
+            low = _axis_gap(m, extent)
+            if not low > far:
+                low = _ee_distance(qb, a0, a1, b0, b1)
+                listed[k] = low < reach
+                n += listed[k]
+        bound[k] = low
+    return n
+
+
+@njit(cache=True)
+def _append_neighbours(pairs, distance, rest_close, n, neighbours, bound, listed):
+    """Append the listed neighbour pairs (listed[k] set) to a pair buffer from row n, with their
+    distances (their bounds, exact for every listed pair); the caller has made room for them."""
+    for k in range(neighbours.shape[0]):
+        if listed[k]:
+            pairs[n, 0] = neighbours[k, 0]
+            pairs[n, 1] = neighbours[k, 1]
+            distance[n] = bound[k]
+            rest_close[n] = _UNKNOWN
+            n += 1
+    return n
+
+
 @njit(cache=True, parallel=True)
 def _build_lists(sc):
     """List every vertex-triangle and edge-edge pair (sharing no vertex) closer, at sc.build_q, than
@@ -915,7 +1066,13 @@ def _build_lists(sc):
     box overlaps a triangle's, or one edge's another's, the boxes of their owners overlap, and the
     pair is found, once, where that pair of triangles is reported (a vertex or an edge against its
     own owner shares a vertex with it). Triangles are fewer and larger than the items, so the grid
-    visits several times fewer pairs than one of all vertices, edges and triangles would."""
+    visits several times fewer pairs than one of all vertices, edges and triangles would. The
+    pairs of triangles that share a vertex are left to the neighbour lists (`_neighbour_vt`,
+    `_neighbour_ee`), whose close pairs follow the grid's in the lists.
+
+    Measured on saved states of the lecture at 64 x 64 (against the grid testing the neighbours'
+    item pairs itself, alternated in one process, the same pairs listed): a rebuild 0.86-0.88 of
+    the time on one thread and 0.91 on two at frame 30, 0.92-0.93 and 0.93-0.96 at frame 12."""
     qb = sc.build_q
     edges = sc.edge_indices
     counts = sc.counts
@@ -959,11 +1116,31 @@ def _build_lists(sc):
     found_vt = np.zeros(_BUILD_CHUNKS, np.int64)
     found_ee = np.zeros(_BUILD_CHUNKS, np.int64)
     g = _grid_arrays(sc)
+    # The neighbour pairs, in the same chunks (of equal row counts): their bounds move to
+    # build_q, and those within reach are flagged, to follow the grid's pairs in the lists.
+    _neighbour_shifts(sc)
+    tris, skin, shift, thickness = sc.tri_indices, sc.skin, sc.neighbour_shift, sc.thickness[0]
+    center = sc.item_center
+    nb_vt, nb_ee = sc.neighbour_vt, sc.neighbour_ee
+    n_nb_vt, n_nb_ee = nb_vt.shape[0], nb_ee.shape[0]
+    bound_vt, bound_ee = sc.neighbour_bound[:n_nb_vt], sc.neighbour_bound[n_nb_vt:]
+    listed_vt, listed_ee = sc.neighbour_listed[:n_nb_vt], sc.neighbour_listed[n_nb_vt:]
+    near_vt = np.zeros(_BUILD_CHUNKS, np.int64)
+    near_ee = np.zeros(_BUILD_CHUNKS, np.int64)
     for i in prange(_BUILD_CHUNKS):
         c = _spread(np.int64(i), _BUILD_CHUNKS)  # not a prange index (see clothsim.kernel_cache)
         found_vt[c], found_ee[c] = _bucket_pairs(
             g, order, bucket[c], bucket[c + 1], slot_vt[c], slot_vt[c + 1], slot_ee[c], slot_ee[c + 1]
         )
+        k0, k1 = (c * n_nb_vt) // _BUILD_CHUNKS, ((c + 1) * n_nb_vt) // _BUILD_CHUNKS
+        near_vt[c] = _neighbour_vt(
+            qb, center, t0, tris, skin, thickness, shift, nb_vt, bound_vt, listed_vt, k0, k1
+        )
+        k0, k1 = (c * n_nb_ee) // _BUILD_CHUNKS, ((c + 1) * n_nb_ee) // _BUILD_CHUNKS
+        near_ee[c] = _neighbour_ee(
+            qb, center, v_count, edges, skin, thickness, shift, nb_ee, bound_ee, listed_ee, k0, k1
+        )
+    sc.neighbour_q[:] = qb  # where the bounds now hold
     # Pack the slices in chunk order; a chunk whose slice was too small gives the buffer size
     # that would have made its slice big enough.
     n_vt = 0
@@ -981,13 +1158,20 @@ def _build_lists(sc):
             _pack_rows(sc.ee_pairs, sc.ee_distance, sc.ee_rest_close, slot_ee[c], n_ee, found_ee[c])
         n_vt += found_vt[c]
         n_ee += found_ee[c]
+    # The neighbour pairs after them, in their lists' order.
+    more_vt, more_ee = near_vt.sum(), near_ee.sum()
+    if n_vt + more_vt > sc.vt_pairs.shape[0] or n_ee + more_ee > sc.ee_pairs.shape[0]:
+        counts[_OVERFLOW] = 1
+    if not counts[_OVERFLOW]:
+        _append_neighbours(sc.vt_pairs, sc.vt_distance, sc.vt_rest_close, n_vt, nb_vt, bound_vt, listed_vt)
+        _append_neighbours(sc.ee_pairs, sc.ee_distance, sc.ee_rest_close, n_ee, nb_ee, bound_ee, listed_ee)
     counts[_REBUILDS] += 1
     if counts[_OVERFLOW]:
-        counts[_VT_COUNT] = max(n_vt, need_vt)
-        counts[_EE_COUNT] = max(n_ee, need_ee)
+        counts[_VT_COUNT] = max(n_vt, need_vt) + more_vt
+        counts[_EE_COUNT] = max(n_ee, need_ee) + more_ee
     else:
-        counts[_VT_COUNT] = n_vt
-        counts[_EE_COUNT] = n_ee
+        counts[_VT_COUNT] = n_vt + more_vt
+        counts[_EE_COUNT] = n_ee + more_ee
 
 
 @njit(cache=True)
@@ -2109,6 +2293,63 @@ def owned_items(tri_indices: np.ndarray, edge_indices: np.ndarray, vertex_count:
     return owned
 
 
+def neighbour_pairs(tri_indices: np.ndarray, edge_indices: np.ndarray, owned: np.ndarray):
+    """(vertex-triangle (N, 2) int32, edge-edge (M, 2) int32): every pair of items sharing no vertex
+    that two triangles sharing a vertex own (see `SelfCollisionArrays.neighbour_vt`): each
+    triangle's owned vertices against the other triangle, the owned edges of one against those of
+    the other (as (lower, higher) edge). In the order of the triangle pairs (lower triangle, then
+    higher), each pair's items in the order of `owned`, so that neighbouring rows read
+    neighbouring vertices."""
+    tris = np.asarray(tri_indices, np.int64)
+    none = (np.zeros((0, 2), np.int32), np.zeros((0, 2), np.int32))
+    if len(tris) < 2:
+        return none
+    # The triangle pairs that share a vertex: the corners sorted by vertex, each against the
+    # corners of the same vertex after it, then the pairs made unique.
+    corners = tris.ravel()
+    order = np.argsort(corners, kind="stable")
+    vertex, holder = corners[order], order // 3
+    pairs = []
+    for offset in range(1, len(corners)):
+        same = vertex[offset:] == vertex[:-offset]
+        if not same.any():
+            break
+        pairs.append(np.stack([holder[:-offset][same], holder[offset:][same]], axis=1))
+    if not pairs:
+        return none
+    pairs = np.sort(np.concatenate(pairs), axis=1)
+    key = np.sort(pairs[:, 0] * len(tris) + pairs[:, 1])  # by t1 (< t2), then t2
+    key = key[np.concatenate([[True], key[1:] != key[:-1]])]
+    t1, t2 = key // len(tris), key % len(tris)
+    owned = np.asarray(owned, np.int64)
+
+    def holds(t, v):  # whether triangle t holds vertex v (arrays of equal length)
+        return (tris[t] == v[:, None]).any(axis=1)
+
+    # Vertex-triangle: t1's vertices against t2, then t2's against t1, for each triangle pair.
+    rank, vt = [], []
+    for side, (ta, tb) in enumerate(((t1, t2), (t2, t1))):
+        for o in range(3):
+            v = owned[ta, o]
+            keep = (v >= 0) & ~holds(tb, np.maximum(v, 0))
+            rank.append(np.nonzero(keep)[0] * 6 + side * 3 + o)
+            vt.append(np.stack([v[keep], tb[keep]], axis=1))
+    vt = np.concatenate(vt)[np.argsort(np.concatenate(rank), kind="stable")]
+    # Edge-edge: each edge t1 owns against each edge t2 owns.
+    edges = np.asarray(edge_indices, np.int64)
+    rank, ee = [], []
+    for o1 in range(3):
+        for o2 in range(3):
+            e, f = owned[t1, 3 + o1], owned[t2, 3 + o2]
+            keep = (e >= 0) & (f >= 0)
+            a, b = edges[np.maximum(e, 0)], edges[np.maximum(f, 0)]
+            keep &= (a[:, :, None] != b[:, None, :]).all(axis=(1, 2))
+            rank.append(np.nonzero(keep)[0] * 9 + o1 * 3 + o2)
+            ee.append(np.sort(np.stack([e[keep], f[keep]], axis=1), axis=1))
+    ee = np.concatenate(ee)[np.argsort(np.concatenate(rank), kind="stable")]
+    return vt.astype(np.int32), ee.astype(np.int32)
+
+
 def vertex_items(tri_indices: np.ndarray, edge_indices: np.ndarray, vertex_count: int):
     """(start (V + 1,) int64, items (2 E + 3 T,) int32): the edges and triangles that hold each
     vertex, as item indices (V + edge, V + E + triangle), in increasing order; vertex i's are
@@ -2213,6 +2454,8 @@ class SelfCollision:
         items = v + e + len(tris)
         capacity = max(64, 4 * (v + e))
         held_start, held = vertex_items(tris, edges, v)
+        owned = owned_items(tris, edges, v)
+        near_vt, near_ee = neighbour_pairs(tris, edges, owned)
         self.arrays = SelfCollisionArrays(
             enabled=np.array([1 if self.enabled else 0], np.int64),
             thickness=np.array([thickness]),
@@ -2235,7 +2478,7 @@ class SelfCollision:
             item_center=np.zeros((items, 3)),
             cell_start=np.zeros(_table_size(4 * len(tris)) + 1, np.int64),
             cell_entries=np.zeros((max(64, 8 * len(tris)), 3), np.int64),
-            owned=owned_items(tris, edges, v),
+            owned=owned,
             failsafe_pass=np.zeros(v, np.int32),
             failsafe_step=np.ones(v),
             vertex_items_start=held_start,
@@ -2244,6 +2487,12 @@ class SelfCollision:
             refresh_items=np.zeros(items, np.int64),
             moved_tris=np.zeros(max(64, int(REFRESH_MOVED_FRACTION * len(tris))), np.int64),
             near_tris=np.zeros(len(tris), np.int64),
+            neighbour_vt=near_vt,
+            neighbour_ee=near_ee,
+            neighbour_bound=np.full(len(near_vt) + len(near_ee), -np.inf),
+            neighbour_listed=np.zeros(len(near_vt) + len(near_ee), np.uint8),
+            neighbour_q=rest.copy(),
+            neighbour_shift=np.zeros(v),
         )
 
     def needs_retry(self) -> bool:
@@ -2278,9 +2527,11 @@ class SelfCollision:
     def search(self) -> tuple[int, int]:
         """Search the pair lists anew at the current build positions and half-skins (the broad
         phase of a rebuild, growing the buffers until they fit) and return the (vertex-triangle,
-        edge-edge) pair counts. For tests and benchmarks: on the same arrays the search is the
-        same work every time; it counts as a rebuild in `stats`."""
+        edge-edge) pair counts. For tests and benchmarks: the neighbour pairs' distance bounds are
+        forgotten first, so on the same arrays the search is the same work every time, a first
+        rebuild's; it counts as a rebuild in `stats`."""
         while True:
+            self.arrays.neighbour_bound[:] = -np.inf
             _build_lists(self.arrays)
             if not self.needs_retry():
                 break
