@@ -253,6 +253,7 @@ class SelfCollisionArrays(NamedTuple):
             shape (table + 1,), int64.
         cell_entries: rows (triangle, cell key, corner mask) of the buckets, shape (entry
             capacity, 3), int64.
+        cell_tally: scratch of the grid's parallel passes, (_GRID_CHUNKS, table) int64.
         owned: the vertices (columns 0-2) and edges (3-5) that each triangle owns, each kind
             followed by -1s: every vertex and edge of the cloth is owned by the first triangle
             that holds it, shape (T, 6), int32.
@@ -309,6 +310,7 @@ class SelfCollisionArrays(NamedTuple):
     item_center: np.ndarray
     cell_start: np.ndarray
     cell_entries: np.ndarray
+    cell_tally: np.ndarray
     owned: np.ndarray
     failsafe_pass: np.ndarray
     failsafe_step: np.ndarray
@@ -538,20 +540,22 @@ def _item_boxes(sc, qb):
         _set_boxes(qb, skin, half, edges, tris, lo, hi, pad, center, items, first, end)
 
 
+_GRID_CHUNKS = 2
+"""A rebuild's two grid passes split the triangles into this many chunks, run in parallel."""
+
+
 @njit(cache=True)
-def _grid_pass(sc, inv_cell, fill) -> int:
-    """Insert every triangle into the buckets of the cells its box overlaps (one entry per cell:
-    two cells of a triangle may share a bucket, and the entries keep them apart by their cell
-    keys). fill = False counts (into cell_start); fill = True writes cell_entries rows (triangle,
-    cell key, corner mask) by decrement. The corner mask has bit d set where the cell is the
+def _grid_pass(lo, hi, t0, first, end, inv_cell, mask, tally, ent, fill) -> int:
+    """Insert triangles first <= t < end into the buckets of the cells their boxes overlap (one
+    entry per cell: two cells of a triangle may share a bucket, and the entries keep them apart by
+    their cell keys). fill = False counts each bucket's entries (into tally, one value per
+    bucket); fill = True writes cell_entries rows (triangle, cell key, corner mask), each bucket's
+    from tally's value for it down. The corner mask has bit d set where the cell is the
     triangle's lowest along axis d: a pair of triangles is reported in a cell exactly when the OR
-    of their masks there is 7. Returns the entry count."""
-    lo, hi = sc.item_lo, sc.item_hi
-    cell_start, ent = sc.cell_start, sc.cell_entries
-    t0 = sc.build_q.shape[0] + sc.edge_indices.shape[0]
-    mask = cell_start.shape[0] - 2
+    of their masks there is 7. lo, hi: the item boxes, t0: the first triangle's item, mask: the
+    table size less one. Returns the entry count."""
     total = 0
-    for t in range(sc.tri_indices.shape[0]):
+    for t in range(first, end):
         k = t0 + t
         x0, y0, z0 = (
             math.floor(lo[k, 0] * inv_cell),
@@ -564,13 +568,52 @@ def _grid_pass(sc, inv_cell, fill) -> int:
                     h = _hash(ix, iy, iz, mask)
                     total += 1
                     if fill:
-                        cell_start[h] -= 1
-                        row = cell_start[h]
+                        tally[h] -= 1
+                        row = tally[h]
                         ent[row, 0] = t
                         ent[row, 1] = _cell_key(ix, iy, iz)
                         ent[row, 2] = (ix == x0) | ((iy == y0) << 1) | ((iz == z0) << 2)
                     else:
-                        cell_start[h] += 1
+                        tally[h] += 1
+    return total
+
+
+@njit(cache=True, parallel=True)
+def _fill_grid(sc, inv_cell) -> int:
+    """Counting-sort every triangle into the hashed grid by its box (`_grid_pass`, both passes in
+    _GRID_CHUNKS parallel chunks of the triangles, each counting into its own row of
+    sc.cell_tally): bucket h gets cell_entries[cell_start[h]:cell_start[h + 1]], each bucket's
+    entries in decreasing triangle order as one serial pass by decrement leaves them (chunk c's
+    below those of the chunks before it), whatever the thread count. Returns the entry count;
+    when it is more than cell_entries holds, nothing is written."""
+    lo, hi, ent, tally, cell_start = sc.item_lo, sc.item_hi, sc.cell_entries, sc.cell_tally, sc.cell_start
+    t0 = sc.build_q.shape[0] + sc.edge_indices.shape[0]
+    n_t = sc.tri_indices.shape[0]
+    table = cell_start.shape[0] - 1
+    mask = table - 1
+    tally[:] = 0
+    totals = np.zeros(_GRID_CHUNKS, np.int64)
+    for c in prange(_GRID_CHUNKS):
+        first, end = (c * n_t) // _GRID_CHUNKS, ((c + 1) * n_t) // _GRID_CHUNKS
+        totals[c] = _grid_pass(lo, hi, t0, first, end, inv_cell, mask, tally[c], ent, np.bool_(False))
+    total = totals.sum()
+    if total > ent.shape[0]:
+        return total
+    # Each chunk's tally becomes the row below which it fills its entries of the bucket.
+    running = 0
+    for h in range(table):
+        for c in range(_GRID_CHUNKS):
+            running += tally[c, h]
+        top = running
+        for c in range(_GRID_CHUNKS):
+            n = tally[c, h]
+            tally[c, h] = top
+            top -= n
+        cell_start[h] = top
+    cell_start[table] = running
+    for c in prange(_GRID_CHUNKS):
+        first, end = (c * n_t) // _GRID_CHUNKS, ((c + 1) * n_t) // _GRID_CHUNKS
+        _grid_pass(lo, hi, t0, first, end, inv_cell, mask, tally[c], ent, np.bool_(True))
     return total
 
 
@@ -661,16 +704,6 @@ def _triangles_apart(qb, center, pad, tris, t0, t1, t2) -> bool:
     x2, y2, z2 = sub3(g2, _row(qb, a2)), sub3(g2, _row(qb, b2)), sub3(g2, _row(qb, c2))
     extent = max(dot3(x1, m), dot3(y1, m), dot3(z1, m)) + max(dot3(x2, m), dot3(y2, m), dot3(z2, m))
     return _axis_apart(m, extent, pad[t0 + t1] + pad[t0 + t2])
-
-
-@njit(cache=True, inline="always")
-def _share_vertex(tris, t1, t2) -> bool:
-    """Whether triangles t1 and t2 have a vertex in common."""
-    for u in range(3):
-        x = tris[t1, u]
-        if x == tris[t2, 0] or x == tris[t2, 1] or x == tris[t2, 2]:
-            return True
-    return False
 
 
 @njit(cache=True, inline="always")
@@ -1090,18 +1123,11 @@ def _build_lists(sc):
     for m in range(counts[_MOVED]):  # the grid holds every triangle by its box again
         sc.item_flags[t0 + sc.moved_tris[m]] &= ~_MOVED_BOX
     counts[_MOVED] = 0
-    sc.cell_start[:] = 0
-    total = _grid_pass(sc, inv, np.bool_(False))  # not a literal (see clothsim.kernel_cache)
+    total = _fill_grid(sc, inv)
     counts[_ENTRIES] = total
     if total > sc.cell_entries.shape[0]:
         counts[_OVERFLOW] = 1
         return
-    running = 0
-    for h in range(sc.cell_start.shape[0] - 1):
-        running += sc.cell_start[h]
-        sc.cell_start[h] = running
-    sc.cell_start[sc.cell_start.shape[0] - 1] = running
-    _grid_pass(sc, inv, np.bool_(True))
 
     # Chunks of about equal entry counts of the bucket order; chunk c searches the buckets
     # order[bucket[c]:bucket[c + 1]] and writes into its share of each pair buffer.
@@ -2478,6 +2504,7 @@ class SelfCollision:
             item_center=np.zeros((items, 3)),
             cell_start=np.zeros(_table_size(4 * len(tris)) + 1, np.int64),
             cell_entries=np.zeros((max(64, 8 * len(tris)), 3), np.int64),
+            cell_tally=np.zeros((_GRID_CHUNKS, _table_size(4 * len(tris))), np.int64),
             owned=owned,
             failsafe_pass=np.zeros(v, np.int32),
             failsafe_step=np.ones(v),
