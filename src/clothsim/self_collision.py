@@ -278,7 +278,8 @@ class SelfCollisionArrays(NamedTuple):
             at neighbour_q, -inf where none is known yet, (N + M,) float64; neighbour_listed:
             scratch of a rebuild, 1 where it lists the pair, (N + M,) uint8.
         neighbour_q: the positions [m] of the last rebuild, (V, 3) float64; neighbour_shift:
-            scratch, each vertex's displacement since then relative to the mean [m], (V,).
+            scratch, each item's displacement since then relative to the mean [m] (the largest
+            of its vertices'), (V + E + T,).
     """
 
     enabled: np.ndarray
@@ -990,11 +991,14 @@ def _pack_rows(pairs, distance, rest_close, source, target, count):
 def _neighbour_shifts(sc):
     """Fill sc.neighbour_shift for a rebuild at sc.build_q: each vertex's displacement from
     sc.neighbour_q relative to the mean displacement (a common translation changes no distance),
-    in length. A pair's distance at build_q is then at least its distance at neighbour_q less the
-    largest shift of a point of each side (the points of an edge or a triangle move by a convex
-    combination of their corners' displacements)."""
+    in length, and each edge's and triangle's the largest of its corners' (the points of an edge
+    or a triangle move by a convex combination of their corners' displacements). A pair's
+    distance at build_q is then at least its distance at neighbour_q less its two items'
+    shifts."""
     qb, nq, shift = sc.build_q, sc.neighbour_q, sc.neighbour_shift
+    edges, tris = sc.edge_indices, sc.tri_indices
     v_count = qb.shape[0]
+    t0 = v_count + edges.shape[0]
     m = np.zeros(3)
     for i in range(v_count):
         for d in range(3):
@@ -1006,6 +1010,10 @@ def _neighbour_shifts(sc):
             x = qb[i, d] - nq[i, d] - m[d]
             s += x * x
         shift[i] = math.sqrt(s)
+    for e in range(edges.shape[0]):
+        shift[v_count + e] = max(shift[edges[e, 0]], shift[edges[e, 1]])
+    for t in range(tris.shape[0]):
+        shift[t0 + t] = max(shift[tris[t, 0]], shift[tris[t, 1]], shift[tris[t, 2]])
 
 
 @njit(cache=True, inline="always")
@@ -1021,54 +1029,56 @@ def _axis_gap(m, extent):
 
 
 @njit(cache=True)
-def _neighbour_vt(qb, center, t0, tris, skin, thickness, shift, pairs, bound, listed, k0, k1) -> int:
+def _neighbour_vt(qb, center, pad, t0, tris, skin, thickness, shift, pairs, bound, listed, k0, k1) -> int:
     """Rows k0 <= k < k1 of the neighbour vertex-triangle pairs at the build positions qb (item
-    centres set there): each pair's lower bound on its distance moves from the last rebuild's
-    positions to qb (less the two sides' largest shifts). A pair whose bound is still beyond its
-    reach (thickness plus the two sides' half-skins, raised by _AXIS_MARGIN against rounding) is
-    not listed; for any other the separating axis of `_vt_apart` gives a new bound, and where
-    that is not beyond reach either, the exact distance, which lists the pair (listed[k] = 1)
-    when it is within reach. In a flat sheet the axis's bound is the exact distance of the
-    nearest neighbours (a vertex across an edge from a triangle, parallel edges side by side).
-    Returns how many are listed."""
+    centres and paddings set there): each pair's lower bound on its distance moves from the last
+    rebuild's positions to qb (less its items' shifts, `_neighbour_shifts`). A pair whose bound is
+    still beyond its reach (thickness plus the two sides' half-skins: the sum of the items'
+    paddings, raised by _AXIS_MARGIN against rounding) is not listed; for any other the
+    separating axis of `_vt_apart` gives a new bound, and where that is not beyond reach either,
+    the exact distance, which lists the pair (listed[k] = 1) when it is within reach. In a flat
+    sheet the axis's bound is the exact distance of the nearest neighbours (a vertex across an
+    edge from a triangle, parallel edges side by side). Returns how many are listed."""
     n = 0
     for k in range(k0, k1):
-        v, t = pairs[k, 0], pairs[k, 1]
-        a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
-        reach = thickness + skin[v] + max(skin[a], skin[b], skin[c])
-        far = reach * _AXIS_MARGIN
-        low = bound[k] - shift[v] - max(shift[a], shift[b], shift[c])
+        v, kt = pairs[k, 0], t0 + pairs[k, 1]
+        far = (pad[v] + pad[kt]) * _AXIS_MARGIN
+        low = bound[k] - shift[v] - shift[kt]
         listed[k] = 0
         if not low > far:
-            m, extent = _vt_axis(qb, center, v, t0 + t, a, b, c)
+            t = pairs[k, 1]
+            a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
+            m, extent = _vt_axis(qb, center, v, kt, a, b, c)
             low = _axis_gap(m, extent)
             if not low > far:
                 low = _vt_distance(qb, v, a, b, c)
-                listed[k] = low < reach
+                listed[k] = low < thickness + skin[v] + max(skin[a], skin[b], skin[c])
                 n += listed[k]
         bound[k] = low
     return n
 
 
 @njit(cache=True)
-def _neighbour_ee(qb, center, v_count, edges, skin, thickness, shift, pairs, bound, listed, k0, k1) -> int:
+def _neighbour_ee(
+    qb, center, pad, v_count, edges, skin, thickness, shift, pairs, bound, listed, k0, k1
+) -> int:
     """The same for rows k0 <= k < k1 of the neighbour edge-edge pairs (bound and listed: their
     rows in the arrays shared with the vertex-triangle pairs, which come first), with the axis of
     `_ee_apart`."""
     n = 0
     for k in range(k0, k1):
-        e, f = pairs[k, 0], pairs[k, 1]
-        a0, a1, b0, b1 = edges[e, 0], edges[e, 1], edges[f, 0], edges[f, 1]
-        reach = thickness + max(skin[a0], skin[a1]) + max(skin[b0], skin[b1])
-        far = reach * _AXIS_MARGIN
-        low = bound[k] - max(shift[a0], shift[a1]) - max(shift[b0], shift[b1])
+        ke, kf = v_count + pairs[k, 0], v_count + pairs[k, 1]
+        far = (pad[ke] + pad[kf]) * _AXIS_MARGIN
+        low = bound[k] - shift[ke] - shift[kf]
         listed[k] = 0
         if not low > far:
-            m, extent = _ee_axis(qb, center, v_count + e, v_count + f, a0, a1, b0, b1)
+            e, f = pairs[k, 0], pairs[k, 1]
+            a0, a1, b0, b1 = edges[e, 0], edges[e, 1], edges[f, 0], edges[f, 1]
+            m, extent = _ee_axis(qb, center, ke, kf, a0, a1, b0, b1)
             low = _axis_gap(m, extent)
             if not low > far:
                 low = _ee_distance(qb, a0, a1, b0, b1)
-                listed[k] = low < reach
+                listed[k] = low < thickness + max(skin[a0], skin[a1]) + max(skin[b0], skin[b1])
                 n += listed[k]
         bound[k] = low
     return n
@@ -1146,7 +1156,7 @@ def _build_lists(sc):
     # build_q, and those within reach are flagged, to follow the grid's pairs in the lists.
     _neighbour_shifts(sc)
     tris, skin, shift, thickness = sc.tri_indices, sc.skin, sc.neighbour_shift, sc.thickness[0]
-    center = sc.item_center
+    center, pad = sc.item_center, sc.item_pad
     nb_vt, nb_ee = sc.neighbour_vt, sc.neighbour_ee
     n_nb_vt, n_nb_ee = nb_vt.shape[0], nb_ee.shape[0]
     bound_vt, bound_ee = sc.neighbour_bound[:n_nb_vt], sc.neighbour_bound[n_nb_vt:]
@@ -1160,11 +1170,11 @@ def _build_lists(sc):
         )
         k0, k1 = (c * n_nb_vt) // _BUILD_CHUNKS, ((c + 1) * n_nb_vt) // _BUILD_CHUNKS
         near_vt[c] = _neighbour_vt(
-            qb, center, t0, tris, skin, thickness, shift, nb_vt, bound_vt, listed_vt, k0, k1
+            qb, center, pad, t0, tris, skin, thickness, shift, nb_vt, bound_vt, listed_vt, k0, k1
         )
         k0, k1 = (c * n_nb_ee) // _BUILD_CHUNKS, ((c + 1) * n_nb_ee) // _BUILD_CHUNKS
         near_ee[c] = _neighbour_ee(
-            qb, center, v_count, edges, skin, thickness, shift, nb_ee, bound_ee, listed_ee, k0, k1
+            qb, center, pad, v_count, edges, skin, thickness, shift, nb_ee, bound_ee, listed_ee, k0, k1
         )
     sc.neighbour_q[:] = qb  # where the bounds now hold
     # Pack the slices in chunk order; a chunk whose slice was too small gives the buffer size
@@ -2519,7 +2529,7 @@ class SelfCollision:
             neighbour_bound=np.full(len(near_vt) + len(near_ee), -np.inf),
             neighbour_listed=np.zeros(len(near_vt) + len(near_ee), np.uint8),
             neighbour_q=rest.copy(),
-            neighbour_shift=np.zeros(v),
+            neighbour_shift=np.zeros(items),
         )
 
     def needs_retry(self) -> bool:
