@@ -27,6 +27,7 @@ from clothsim.self_collision import (
     SKIN_MIN_FACTOR,
     SelfCollision,
     _build_lists,
+    _cell_key,
     _ee_apart,
     _spread,
     _triangles_apart,
@@ -189,6 +190,43 @@ def test_broad_phase_lists_exactly_the_close_pairs(largest_skin):
         assert len(vt) == len(set(vt)) and len(ee) == len(set(ee))
         assert set(vt) == expected_vt
         assert set(ee) == expected_ee
+
+
+def test_grid_buckets_hold_each_triangle_cell_once_in_decreasing_triangle_order():
+    """After a rebuild of a crumpled cloth, on one thread and on two (the grid's passes run in
+    chunks of the triangles): the grid has one entry for each cell that a triangle's box
+    overlaps, each bucket holds its triangles in decreasing order (the order in which the search
+    visits them, and `_bucket_order` takes a bucket's last as its lowest), and the entries are
+    the same on both."""
+    rng = np.random.default_rng(3)
+    topology = grid_cloth((0.3, 0.3), (12, 12), (0.0, 0.0, 0.0))
+    model = build_model(topology, COTTON, dtype=np.float64)
+    q = topology.rest_q + rng.normal(scale=0.01, size=topology.rest_q.shape)
+    grids = []
+    threads = numba.get_num_threads()
+    try:
+        for n in (1, 2):
+            numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
+            sc = SelfCollision(model)
+            sc.arrays.build_q[:] = q
+            sc.arrays.skin[:] = 0.003
+            sc.search()
+            a = sc.arrays
+            grids.append((a.cell_start.copy(), a.cell_entries[: a.counts[2]].copy()))
+    finally:
+        numba.set_num_threads(threads)
+    (start, entries), (start_2, entries_2) = grids
+    assert np.array_equal(start, start_2) and np.array_equal(entries, entries_2)
+    inv = a.state[2]
+    t0 = len(q) + len(a.edge_indices)
+    expected = []
+    for t in range(len(a.tri_indices)):
+        lo = np.floor(a.item_lo[t0 + t] * inv).astype(np.int64)
+        hi = np.floor(a.item_hi[t0 + t] * inv).astype(np.int64)
+        expected += [(t, _cell_key(*(lo + np.array(c)))) for c in np.ndindex(*(hi - lo + 1))]
+    assert sorted(map(tuple, entries[:, :2].tolist())) == sorted(expected)
+    for h in range(len(start) - 1):
+        assert np.all(np.diff(entries[start[h] : start[h + 1], 0]) <= 0)
 
 
 def test_neighbour_pairs_are_the_item_pairs_of_triangles_sharing_a_vertex():

@@ -954,10 +954,8 @@ def _bucket_order(sc):
     lowest = np.empty(cell_start.shape[0] - 1, np.int64)
     tally = np.zeros(n_tris + 1, np.int64)
     for h in range(lowest.shape[0]):
-        m = n_tris
-        if cell_start[h + 1] - cell_start[h] >= 2:
-            for i in range(cell_start[h], cell_start[h + 1]):
-                m = min(m, ent[i, 0])
+        # A bucket's entries are in decreasing triangle order (`_fill_grid`): its last is lowest.
+        m = ent[cell_start[h + 1] - 1, 0] if cell_start[h + 1] - cell_start[h] >= 2 else n_tris
         lowest[h] = m
         tally[m] += 1
     used = lowest.shape[0] - tally[n_tris]
@@ -2354,6 +2352,7 @@ def neighbour_pairs(tri_indices: np.ndarray, edge_indices: np.ndarray, owned: np
     if not pairs:
         return none
     pairs = np.sort(np.concatenate(pairs), axis=1)
+    pairs = pairs[pairs[:, 0] != pairs[:, 1]]  # a degenerate triangle holds a vertex twice
     key = np.sort(pairs[:, 0] * len(tris) + pairs[:, 1])  # by t1 (< t2), then t2
     key = key[np.concatenate([[True], key[1:] != key[:-1]])]
     t1, t2 = key // len(tris), key % len(tris)
