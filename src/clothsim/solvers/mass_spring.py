@@ -33,8 +33,9 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
-from numba import njit, prange, uint64
+from numba import get_thread_id, njit, prange, uint64
 
 from clothsim.constraints import EPSILON_LENGTH, spring_force
 from clothsim.contact import detect_contacts
@@ -43,7 +44,6 @@ from clothsim.solvers.base import Solver
 from clothsim.solvers.common import (
     FUSED_MULTIPLY_ADD,
     accumulate_vertex_normals,
-    drag_normal_velocity,
     integrate_and_predict,
     resolve_all_contacts,
 )
@@ -188,6 +188,15 @@ def grid_stencil(model) -> tuple[np.ndarray, ...] | None:
     )
 
 
+def allocate_stencil_scratch(particle_count: int, offsets: np.ndarray, dtype) -> np.ndarray:
+    """The scratch of `stencil_forces_and_predict` for a grid of particle_count particles with the
+    stencil's offsets: a slot of 6 rows per Numba thread (get_thread_id() < get_num_threads() <=
+    NUMBA_NUM_THREADS), each as wide as a chunk and the springs that reach into it from below."""
+    reach = max((int(o) for o in offsets if o < particle_count), default=0)
+    width = min(particle_count, STENCIL_CHUNK) + reach
+    return np.zeros((numba.config.NUMBA_NUM_THREADS, 6, width), dtype)
+
+
 @njit(cache=True, error_model="numpy", fastmath=FUSED_MULTIPLY_ADD, inline="always")
 def _direction_forces(qf, qdf, rest, stiffness, damping, forces, first, count, offset):
     """The forces of the springs from particles first:first + count along one direction
@@ -278,11 +287,10 @@ def _stencil_chunk(
     process: 1.25x faster at 128 x 128, 1.17x at 256 x 256, 1.1x at 512 x 512 on two threads,
     where the memory traffic bounds it).
 
-    The Euler step at the end repeats `integrate_and_predict`'s arithmetic on the chunk's sums:
-    written as a shared per-particle helper that takes the arrays, the loop took 2.5x as long
-    (measured).
+    The Euler step at the end (`_euler_rows`) repeats `integrate_and_predict`'s arithmetic on the
+    chunk's sums.
 
-    scratch (6, W), W >= STENCIL_CHUNK + the largest offset below V: one direction's forces
+    scratch (6, W), W >= end - start + the largest offset below V: one direction's forces
     (rows 0-2) and the chunk's force sums (rows 3-5).
     """
     n = uint64(q.shape[0])
@@ -318,24 +326,51 @@ def _stencil_chunk(
         if size > after:  # springs from below only
             _add_forces(sums, forces, after, size - after, shift, shift + after - o, 2)
     real = q.dtype.type
-    dt_r = real(dt)
     keep = real(1.0 - math.exp(-drag * dt))
+    nf = normals.reshape(normals.size)
+    q_outf, qd_outf = q_out.reshape(q_out.size), qd_out.reshape(qd_out.size)
+    if drag > 0.0:
+        _euler_rows(qf, qdf, inv_mass, gravity, nf, keep, real(dt), sums, first, last, True, q_outf, qd_outf)
+    else:
+        _euler_rows(qf, qdf, inv_mass, gravity, nf, keep, real(dt), sums, first, last, False, q_outf, qd_outf)
+
+
+@njit(cache=True, error_model="numpy", fastmath=FUSED_MULTIPLY_ADD, inline="always")
+def _euler_rows(qf, qdf, inv_mass, gravity, nf, keep, dt, sums, first, last, with_drag, q_outf, qd_outf):
+    """Semi-implicit Euler for particles first:last from their force sums (rows x, y, z, column
+    i - first): `integrate_and_predict`'s arithmetic, with `drag_normal_velocity` when with_drag
+    (a constant at both call sites), written without branches (a pinned particle, inv_mass 0,
+    keeps its velocity by a select) on the flattened (3 V,) positions qf, velocities qdf and
+    normals nf, so that the loop compiles to SIMD. The same bits as the per-particle loop with
+    branches, which was a quarter of the grid substep (measured at 512 x 512)."""
+    zero = qf.dtype.type(0.0)
+    one, two, three = uint64(1), uint64(2), uint64(3)
     g0, g1, g2 = gravity[0, 0], gravity[0, 1], gravity[0, 2]
     sx, sy, sz = sums
-    for i in range(start, end):
-        c = i - start
+    for t in range(last - first):
+        i = first + t
+        a = three * i
         w = inv_mass[i]
-        v0, v1, v2 = qd[i, 0], qd[i, 1], qd[i, 2]
-        if w != 0.0:  # pinned particles are kinematic: they keep their velocity (clothsim.pins)
-            v0 += dt_r * (sx[c] * w + g0)
-            v1 += dt_r * (sy[c] * w + g1)
-            v2 += dt_r * (sz[c] * w + g2)
-            if drag > 0.0:
-                v0, v1, v2 = drag_normal_velocity(v0, v1, v2, normals, i, keep)
-        qd_out[i, 0], qd_out[i, 1], qd_out[i, 2] = v0, v1, v2
-        q_out[i, 0] = q[i, 0] + dt_r * v0
-        q_out[i, 1] = q[i, 1] + dt_r * v1
-        q_out[i, 2] = q[i, 2] + dt_r * v2
+        u0, u1, u2 = qdf[a], qdf[a + one], qdf[a + two]
+        v0 = u0 + dt * (sx[t] * w + g0)
+        v1 = u1 + dt * (sy[t] * w + g1)
+        v2 = u2 + dt * (sz[t] * w + g2)
+        if with_drag:
+            n0, n1, n2 = nf[a], nf[a + one], nf[a + two]
+            nn = n0 * n0 + n1 * n1 + n2 * n2
+            vn = keep * (v0 * n0 + v1 * n1 + v2 * n2) / nn
+            vn = vn if nn > EPSILON_LENGTH**4 else zero  # a degenerate normal: no drag
+            v0 -= vn * n0
+            v1 -= vn * n1
+            v2 -= vn * n2
+        free = w != zero
+        v0 = v0 if free else u0
+        v1 = v1 if free else u1
+        v2 = v2 if free else u2
+        qd_outf[a], qd_outf[a + one], qd_outf[a + two] = v0, v1, v2
+        q_outf[a] = qf[a] + dt * v0
+        q_outf[a + one] = qf[a + one] + dt * v1
+        q_outf[a + two] = qf[a + two] + dt * v2
 
 
 @njit(cache=True, parallel=True)
@@ -343,12 +378,15 @@ def stencil_forces_and_predict(
     q, qd, inv_mass, gravity, normals, drag, dt, offsets, rest, stiffness, damping, scratch, q_out, qd_out
 ):
     """Spring forces, gravity, drag and the semi-implicit Euler prediction of a grid cloth into
-    (q_out, qd_out), fused chunk by chunk (the chunks in parallel, `_stencil_chunk`); scratch
-    (chunks, 6, STENCIL_CHUNK + the largest offset) holds each chunk's forces and force sums.
-    normals (V, 3) are read only when drag > 0 [1/s]. A chunk's arithmetic does not depend on
-    the thread that runs it, so the result does not depend on the number of threads."""
+    (q_out, qd_out), fused chunk by chunk of STENCIL_CHUNK particles (the chunks in parallel,
+    `_stencil_chunk`). scratch (threads, 6, min(V, STENCIL_CHUNK) + the largest offset below
+    V), one slot per Numba thread (`allocate_stencil_scratch`), holds the forces and force sums
+    of the chunk that thread runs: a thread reuses its slot for all its chunks, so the slot stays
+    in that core's cache instead of each chunk's rows being written back to memory (measured at
+    512 x 512: 0.91-0.96 of the time of a slot per chunk). A chunk's arithmetic does not depend
+    on the thread or the slot, so the result does not depend on the number of threads."""
     n = q.shape[0]
-    for chunk in prange(scratch.shape[0]):
+    for chunk in prange((n + STENCIL_CHUNK - 1) // STENCIL_CHUNK):
         _stencil_chunk(
             q,
             qd,
@@ -361,7 +399,7 @@ def stencil_forces_and_predict(
             rest,
             stiffness,
             damping,
-            scratch[chunk],
+            scratch[get_thread_id()],
             chunk * STENCIL_CHUNK,
             min(n, (chunk + 1) * STENCIL_CHUNK),
             q_out,
@@ -526,9 +564,7 @@ class MassSpringSolver(Solver):
         if stencil is not None:
             self.layout = "stencil"
             self._stencil = stencil
-            chunks = (n + STENCIL_CHUNK - 1) // STENCIL_CHUNK
-            width = STENCIL_CHUNK + max((int(o) for o in stencil[0] if o < n), default=0)
-            self._scratch = np.zeros((chunks, 6, width), dtype)
+            self._scratch = allocate_stencil_scratch(n, stencil[0], dtype)
             empty = np.zeros(0, dtype)
             self._adjacency = (np.zeros(1, np.int64), np.zeros(0, np.uint32), empty, empty, empty)
             self._accel = np.zeros((0, 3), dtype)
@@ -541,7 +577,7 @@ class MassSpringSolver(Solver):
             self._accel = np.zeros((n, 3), dtype)
         self._drag = float(model.drag)
         self._thickness = float(model.thickness)
-        chunks = self._scratch.shape[0]
+        chunks = (n + STENCIL_CHUNK - 1) // STENCIL_CHUNK if self.layout == "stencil" else 0
         self.launch.enabled = self.launch.enabled and chunks >= STENCIL_PARALLEL_CHUNKS
 
     def default_substeps(self, model, frame_dt: float) -> int:
