@@ -34,7 +34,10 @@ Sections (all in one run; the table is printed and, with --json, written as JSON
    wall time), stopped early on the budget (the table says how many frames).
 6. startup: `clothsim run sphere --frames 1` as a new process, with an empty Numba cache (a fresh
    NUMBA_CACHE_DIR: cold) and again with the cache it left (warm): wall time of the whole
-   process, which bounds the time to the first simulated frame from above.
+   process, which bounds the time to the first simulated frame from above (it also writes the
+   result and its OBJ, which imports trimesh). Then, warm, the time from launching a process
+   to the end of the first substep of the lecture's scene (`STARTUP_PROBE`), the start-up that
+   a user waits for before the simulation runs, and the import's share of it.
 
     python benchmarks/bench_solvers.py --quick             # ~2 minutes: 32..128, short runs
     python benchmarks/bench_solvers.py --json bench.json   # everything, 32..512 (~15 minutes)
@@ -273,8 +276,28 @@ def time_frames(scene, frames: int, budget: float) -> dict:
 # 6. start-up
 
 
+STARTUP_PROBE = """
+import sys, time
+import clothsim
+from clothsim.cli import bundled_scene_path
+imported = time.time()
+sim = clothsim.Simulation(clothsim.load_scene(bundled_scene_path("sphere")))
+sim.substep()
+print(imported, time.time())
+"""
+"""A new process that builds the lecture's simulation and runs its first substep; it prints the
+wall-clock times (time.time(), the same clock as the parent's) when clothsim was imported and
+when that substep had finished."""
+
+STARTUP_PROBES = 3
+"""Warm probes of the time to the first substep; the median is reported."""
+
+
 def time_startup() -> dict:
-    """Wall time of `clothsim run sphere --frames 1`, cold (empty Numba cache) and warm."""
+    """Wall time of `clothsim run sphere --frames 1`, cold (empty Numba cache) and warm, and, warm,
+    the time from launching a new process to the end of its first substep of the lecture's scene
+    (`STARTUP_PROBE`: import, scene, Simulation with its kernels loaded from the cache, one
+    substep), with the import's share."""
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
         env = dict(os.environ, NUMBA_CACHE_DIR=str(Path(tmp) / "numba-cache"))
@@ -284,6 +307,15 @@ def time_startup() -> dict:
             t0 = time.perf_counter()
             subprocess.run(command, env=env, check=True, capture_output=True)
             out[f"{name}_s"] = time.perf_counter() - t0
+        probes = []
+        for _ in range(STARTUP_PROBES):
+            launched = time.time()
+            done = subprocess.run(
+                [sys.executable, "-c", STARTUP_PROBE], env=env, check=True, capture_output=True, text=True
+            )
+            imported, simulated = (float(x) for x in done.stdout.split())
+            probes.append((simulated - launched, imported - launched))
+        out["first_substep_s"], out["import_s"] = statistics.median(probes)
     return out
 
 
@@ -493,7 +525,9 @@ def main(argv: list[str] | None = None) -> dict:
         report["startup"] = s
         print(
             f"\nstart-up, `clothsim run sphere --frames 1` (whole process): cold {s['cold_s']:.2f} s, "
-            f"warm {s['warm_s']:.2f} s, warm again {s['warm_again_s']:.2f} s"
+            f"warm {s['warm_s']:.2f} s, warm again {s['warm_again_s']:.2f} s; warm, from launching a "
+            f"process to the end of its first substep {s['first_substep_s']:.2f} s "
+            f"(of which importing clothsim {s['import_s']:.2f} s; median of {STARTUP_PROBES})"
         )
 
     report["load_average_end"] = _load()
