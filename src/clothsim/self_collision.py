@@ -985,6 +985,24 @@ def _pack_rows(pairs, distance, rest_close, source, target, count):
         rest_close[target + k] = rest_close[source + k]
 
 
+@njit(cache=True, inline="always")
+def _mean_difference(x, y):
+    """The mean of x[i] - y[i] over the rows of two (V, 3) arrays, as a tuple of three float64 (0
+    for V = 0): the mean displacement from y to x, which the skins and bounds are relative to
+    (a common translation changes no distance). Scalar sums in row order on the flattened
+    arrays, with unsigned indices."""
+    xf, yf = x.reshape(x.size), y.reshape(y.size)
+    one, two, three = np.uint64(1), np.uint64(2), np.uint64(3)
+    s0 = s1 = s2 = 0.0
+    for i in range(np.uint64(x.shape[0])):
+        a = three * i
+        s0 += xf[a] - yf[a]
+        s1 += xf[a + one] - yf[a + one]
+        s2 += xf[a + two] - yf[a + two]
+    n = max(x.shape[0], 1)
+    return s0 / n, s1 / n, s2 / n
+
+
 @njit(cache=True)
 def _neighbour_shifts(sc):
     """Fill sc.neighbour_shift for a rebuild at sc.build_q: each vertex's displacement from
@@ -997,11 +1015,7 @@ def _neighbour_shifts(sc):
     edges, tris = sc.edge_indices, sc.tri_indices
     v_count = qb.shape[0]
     t0 = v_count + edges.shape[0]
-    m = np.zeros(3)
-    for i in range(v_count):
-        for d in range(3):
-            m[d] += qb[i, d] - nq[i, d]
-    m /= max(v_count, 1)
+    m = _mean_difference(qb, nq)
     for i in range(v_count):
         s = 0.0
         for d in range(3):
@@ -1216,26 +1230,17 @@ def _within_skins(q_prev, q, sc) -> bool:
     every vertex keeps within its half-skin, so that the lists hold every pair that can come
     within the thickness on these paths.
 
-    It runs before every substep's self-contact, so it is written for speed: scalar sums and the
-    flattened (3 V,) arrays with unsigned indices, no branch in the second loop (SIMD). The same
-    sums in the same order as a loop over (V, 3) rows with the sums in arrays, so the same bits;
-    measured on the lecture at 64 x 64, frame 45: 0.59 of the time (25 against 42 us)."""
+    It runs before every substep's self-contact, so it is written for speed: scalar sums
+    (`_mean_difference`) and the flattened (3 V,) arrays with unsigned indices, no branch in the
+    second loop (SIMD). The same sums in the same order as a loop over (V, 3) rows with the sums
+    in arrays, so the same bits; measured on the lecture at 64 x 64, frame 45: 0.59 of the time
+    (25 against 42 us)."""
     qb, dev, skin = sc.build_q, sc.deviation, sc.skin
     v_count = q.shape[0]
     pf, qf, bf = q_prev.reshape(q_prev.size), q.reshape(q.size), qb.reshape(qb.size)
     one, two, three = np.uint64(1), np.uint64(2), np.uint64(3)
-    p0 = p1 = p2 = 0.0  # the mean displacements at the two ends
-    m0 = m1 = m2 = 0.0
-    for i in range(np.uint64(v_count)):
-        a = three * i
-        p0 += pf[a] - bf[a]
-        p1 += pf[a + one] - bf[a + one]
-        p2 += pf[a + two] - bf[a + two]
-        m0 += qf[a] - bf[a]
-        m1 += qf[a + one] - bf[a + one]
-        m2 += qf[a + two] - bf[a + two]
-    p0, p1, p2 = p0 / v_count, p1 / v_count, p2 / v_count
-    m0, m1, m2 = m0 / v_count, m1 / v_count, m2 / v_count
+    p0, p1, p2 = _mean_difference(q_prev, qb)  # the mean displacements at the two ends
+    m0, m1, m2 = _mean_difference(q, qb)
     within = True
     for i in range(np.uint64(v_count)):
         a = three * i
@@ -1384,13 +1389,11 @@ def _refresh_lists(q_prev, q, sc) -> bool:
                 counts[_MOVED] += 1
         # New build positions and half-skins, as a rebuild sets them, and the items' boxes.
         mid = np.zeros(3)
-        step = np.zeros(3)
         for i in range(v_count):
             for d in range(3):
                 mid[d] += 0.5 * (q_prev[i, d] + q[i, d]) - qb[i, d]
-                step[d] += q[i, d] - q_prev[i, d]
         mid /= v_count
-        step /= v_count
+        step = _mean_difference(q, q_prev)
         smallest = sc.skin_min[0]
         for r in range(n_v):
             i = items[r]
@@ -1649,11 +1652,7 @@ def _update_lists(q_prev, q, sc) -> bool:
                 return True
     # Rebuild about the middle of the substep's path; each vertex's half-skin grows with its own
     # motion in this substep (relative to the mean), so the lists last a few substeps.
-    m = np.zeros(3)
-    for i in range(v_count):
-        for d in range(3):
-            m[d] += q[i, d] - q_prev[i, d]
-    m /= v_count
+    m = _mean_difference(q, q_prev)
     smallest = sc.skin_min[0]
     for i in range(v_count):
         for d in range(3):
