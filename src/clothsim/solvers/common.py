@@ -122,18 +122,16 @@ def vertex_normals(q, tri_indices, normals):
 
 
 @njit(cache=True, inline="always")
-def drag_normal_velocity(v0, v1, v2, normals, i, keep):
-    """Air drag on particle i's velocity: its component along the vertex normal normals[i] (of any
+def drag_normal_velocity(v0, v1, v2, n0, n1, n2, keep):
+    """Air drag on a particle's velocity v: its component along the vertex normal n (of any
     length) shrinks by the fraction keep = 1 - exp(-drag dt) (v_n *= exp(-drag dt),
-    unconditionally stable); unchanged where the normal is degenerate."""
-    n0, n1, n2 = normals[i, 0], normals[i, 1], normals[i, 2]
+    unconditionally stable); unchanged where the normal is degenerate. Written with a select, not
+    a branch, so that a loop over particles that calls it can compile to SIMD (the mass-spring
+    stencil's `_euler_rows`)."""
     nn = n0 * n0 + n1 * n1 + n2 * n2
-    if nn > EPSILON_LENGTH**4:
-        vn = keep * (v0 * n0 + v1 * n1 + v2 * n2) / nn
-        v0 -= vn * n0
-        v1 -= vn * n1
-        v2 -= vn * n2
-    return v0, v1, v2
+    vn = keep * (v0 * n0 + v1 * n1 + v2 * n2) / nn
+    drag = nn > EPSILON_LENGTH**4
+    return (v0 - vn * n0 if drag else v0), (v1 - vn * n1 if drag else v1), (v2 - vn * n2 if drag else v2)
 
 
 @njit(cache=True, parallel=True, fastmath=FUSED_MULTIPLY_ADD)
@@ -163,7 +161,8 @@ def integrate_and_predict(q, qd, accel, inv_mass, normals, drag, dt, q_out, qd_o
                 v1 += dt_r * accel[0, 1]
                 v2 += dt_r * accel[0, 2]
             if drag > 0.0:
-                v0, v1, v2 = drag_normal_velocity(v0, v1, v2, normals, i, keep)
+                n0, n1, n2 = normals[i, 0], normals[i, 1], normals[i, 2]
+                v0, v1, v2 = drag_normal_velocity(v0, v1, v2, n0, n1, n2, keep)
         qd_out[i, 0], qd_out[i, 1], qd_out[i, 2] = v0, v1, v2
         q_out[i, 0] = q[i, 0] + dt_r * v0
         q_out[i, 1] = q[i, 1] + dt_r * v1

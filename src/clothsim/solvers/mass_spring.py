@@ -44,6 +44,7 @@ from clothsim.solvers.base import Solver
 from clothsim.solvers.common import (
     FUSED_MULTIPLY_ADD,
     accumulate_vertex_normals,
+    drag_normal_velocity,
     integrate_and_predict,
     resolve_all_contacts,
 )
@@ -340,9 +341,10 @@ def _euler_rows(qf, qdf, inv_mass, gravity, nf, keep, dt, sums, first, last, wit
     """Semi-implicit Euler for particles first:last from their force sums (rows x, y, z, column
     i - first): `integrate_and_predict`'s arithmetic, with `drag_normal_velocity` when with_drag
     (a constant at both call sites), written without branches (a pinned particle, inv_mass 0,
-    keeps its velocity by a select) on the flattened (3 V,) positions qf, velocities qdf and
-    normals nf, so that the loop compiles to SIMD. The same bits as the per-particle loop with
-    branches, which was a quarter of the grid substep (measured at 512 x 512)."""
+    keeps its velocity by a select, and `drag_normal_velocity` selects too) on the flattened
+    (3 V,) positions qf, velocities qdf and normals nf, so that the loop compiles to SIMD. The
+    same bits as the per-particle loop with branches, which was a quarter of the grid substep
+    (measured at 512 x 512)."""
     zero = qf.dtype.type(0.0)
     one, two, three = uint64(1), uint64(2), uint64(3)
     g0, g1, g2 = gravity[0, 0], gravity[0, 1], gravity[0, 2]
@@ -356,13 +358,7 @@ def _euler_rows(qf, qdf, inv_mass, gravity, nf, keep, dt, sums, first, last, wit
         v1 = u1 + dt * (sy[t] * w + g1)
         v2 = u2 + dt * (sz[t] * w + g2)
         if with_drag:
-            n0, n1, n2 = nf[a], nf[a + one], nf[a + two]
-            nn = n0 * n0 + n1 * n1 + n2 * n2
-            vn = keep * (v0 * n0 + v1 * n1 + v2 * n2) / nn
-            vn = vn if nn > EPSILON_LENGTH**4 else zero  # a degenerate normal: no drag
-            v0 -= vn * n0
-            v1 -= vn * n1
-            v2 -= vn * n2
+            v0, v1, v2 = drag_normal_velocity(v0, v1, v2, nf[a], nf[a + one], nf[a + two], keep)
         free = w != zero
         v0 = v0 if free else u0
         v1 = v1 if free else u1
