@@ -21,14 +21,23 @@ from clothsim.materials import MATERIAL_PRESETS
 from clothsim.model import build_model
 from clothsim.scene import ClothSpec, Scene, SimulationSettings, SolverName, SphereSpec, grid_pin_names
 from clothsim.self_collision import (
+    ACTIVATE_PARALLEL_MIN,
     CCD_GAP_FACTOR,
+    FAILSAFE_PARALLEL_MIN,
     SKIN_COARSE_FACTOR,
     SKIN_GAP_FRACTION,
     SKIN_MIN_FACTOR,
     SelfCollision,
+    _activate,
+    _activate_ee,
+    _activate_vt,
     _build_lists,
     _cell_key,
     _ee_apart,
+    _ensure_lists,
+    _first_unsafe,
+    _next_unsafe,
+    _pair_arrays,
     _spread,
     _triangles_apart,
     _vt_apart,
@@ -682,6 +691,48 @@ def test_self_collision_does_not_depend_on_the_thread_count(tmp_path):
     finally:
         numba.set_num_threads(threads)
     assert finals[0] == finals[1]
+
+
+def test_parallel_activation_and_failsafe_search_equal_one_pass_over_the_lists():
+    """With ACTIVATE_PARALLEL_MIN listed pairs or more the activation tests the lists in parallel
+    chunks, and with FAILSAFE_PARALLEL_MIN or more the failsafe searches them so for its first
+    pair; with fewer, each runs as one pass over each list on the calling thread. Both ways give
+    the same: the same active pairs in the same rows with the same reference normals, and the same
+    first pair to stop short. Two sheets 2 mm apart, the upper one moving 2 mm down (into
+    contact) and one of its vertices through the lower sheet; then the whole cloth moving up."""
+    vertices, faces, lower = _two_sheets(24, gap=0.5 * THICKNESS)
+    model = _model(vertices, faces, pinned=lower)
+    sc = SelfCollision(model)
+    q_prev = model.particle_rest_q.copy()
+    q = q_prev.copy()
+    q[len(lower) :, 1] -= 0.002
+    crossing = len(lower) + 24 * 12 + 12
+    q[crossing, 1] = -0.01
+    while not _ensure_lists(q_prev, q, sc.arrays):
+        assert sc.needs_retry()
+    a = sc.arrays
+    n_vt, n_ee = sc.stats["vertex_triangle_pairs"], sc.stats["edge_edge_pairs"]
+    assert n_vt + n_ee >= max(ACTIVATE_PARALLEL_MIN, FAILSAFE_PARALLEL_MIN)
+    got = _activate(q_prev, q, a)
+    active, ref = a.active[: got[1]].copy(), a.active_ref[: got[1]].copy()
+    g = _pair_arrays(a)
+    zero = np.int64(0)
+    k_vt = _activate_vt(q_prev, q, g, zero, np.int64(n_vt))
+    k_ee = _activate_ee(q_prev, q, g, zero, np.int64(n_ee), np.int64(n_vt))
+    rows = np.concatenate([np.arange(k_vt), n_vt + np.arange(k_ee)])
+    assert got == (k_vt, k_vt + k_ee) and k_vt > 0 and k_ee > 0
+    assert np.array_equal(active, a.active[rows]) and np.array_equal(ref, a.active_ref[rows])
+    a.failsafe_pass[:] = 0
+    n, first = np.int64(n_vt + n_ee), np.int64(1)
+    for end in (q, q_prev + [0.0, 0.001, 0.0]):  # into contact; the whole cloth up, nothing to stop
+        while not _ensure_lists(q_prev, end, sc.arrays):
+            assert sc.needs_retry()
+        g = _pair_arrays(sc.arrays)
+        n_vt = np.int64(sc.stats["vertex_triangle_pairs"])
+        n = n_vt + sc.stats["edge_edge_pairs"]
+        one_pass = _next_unsafe(q_prev, end, g, zero, n, n_vt, first, first)[0]
+        assert (one_pass < n) == (end is q)
+        assert _first_unsafe(q_prev, end, g, n_vt, n, first) == one_pass
 
 
 @pytest.mark.parametrize("count", [2, 32, 64])

@@ -111,6 +111,8 @@ __all__ = [
     "REFRESH_MAX_VERTICES",
     "REFRESH_MOVED_FRACTION",
     "REFRESH_ROUNDS",
+    "ACTIVATE_PARALLEL_MIN",
+    "FAILSAFE_PARALLEL_MIN",
 ]
 
 SELF_CONTACT_ITERATIONS = 2
@@ -156,6 +158,19 @@ REFRESH_MOVED_FRACTION = 0.25
 """The lists are rebuilt, not refreshed, when a refresh would leave more than this fraction of the
 triangles (at least 64) away from the boxes the grid holds them by: every refresh's search tests
 each of those triangles."""
+
+ACTIVATE_PARALLEL_MIN = 2048
+"""With fewer listed pairs the activation (`_activate`) tests each list in one chunk on the calling
+thread (the same active pairs in the same order): the work would not pay for a parallel launch.
+Measured on the lecture at 64 x 64, two threads, parallel against serial: no pairs (free fall)
+11.1 against 5.9 us, 504 pairs 29 against 22, 1414 pairs 26 against 19, 2404 pairs 27.5 against
+28.1, 5595 pairs 51 against 60."""
+
+FAILSAFE_PARALLEL_MIN = 4096
+"""The same for the failsafe's search for the first pair it stops short (`_first_unsafe`), whose
+test of a pair is cheaper (most are settled by their bound): no pairs 8.3 against 0.4 us, 504
+pairs 18 against 7, 2404 pairs 22 against 14, 5595 pairs 30 against 27.5, 6276 pairs 30 against
+36.5."""
 
 REFRESH_ROUNDS = 2
 """Refreshes in a row for one list update before it rebuilds instead (a refresh shifts the mean
@@ -1829,7 +1844,8 @@ def _activate(q_prev, q, sc) -> tuple[int, int]:
 
     The chunks of each list are tested in parallel, each into the rows of its own pairs
     (`_activate_vt`, `_activate_ee`), and then moved down, in chunk order, to follow one another:
-    the order of the lists, whatever the thread count. Measured on the lecture at 64 x 64, two
+    the order of the lists, whatever the thread count. Lists of fewer than ACTIVATE_PARALLEL_MIN
+    pairs are each one chunk, on the calling thread (the same rows). Measured on the lecture at 64 x 64, two
     threads, against the serial loop it replaced: 0.63 of the time at frame 11 (29 thousand pairs
     listed, 7 thousand active), 0.70-0.79 at frames 30 and 45 (4-6 thousand listed); the whole
     lecture 0.98 (compare_builds, bitwise equal)."""
@@ -1841,17 +1857,23 @@ def _activate(q_prev, q, sc) -> tuple[int, int]:
     # Task 2i tests a chunk of the vertex-triangle list, task 2i + 1 the same chunk of the edge-edge
     # list: the threads' contiguous shares of the tasks then hold as many of each, and the chunks
     # from all over the lists (`_spread`).
-    for task in prange(2 * chunks):
-        j = np.int64(task)  # not a prange index (see clothsim.kernel_cache)
-        c = _spread(j // 2, chunks)
-        if j % 2 == 0:
-            k0, k1 = c * n_vt_listed // chunks, (c + 1) * n_vt_listed // chunks
-            first[c] = k0
-            found[c] = _activate_vt(q_prev, q, g, k0, k1)
-        else:
-            k0, k1 = c * n_ee_listed // chunks, (c + 1) * n_ee_listed // chunks
-            first[chunks + c] = n_vt_listed + k0
-            found[chunks + c] = _activate_ee(q_prev, q, g, k0, k1, n_vt_listed)
+    if n_vt_listed + n_ee_listed < ACTIVATE_PARALLEL_MIN:  # each list in one chunk, the same rows
+        z = np.int64(0)
+        found[0] = _activate_vt(q_prev, q, g, z, n_vt_listed)
+        first[chunks] = n_vt_listed
+        found[chunks] = _activate_ee(q_prev, q, g, z, n_ee_listed, n_vt_listed)
+    else:
+        for task in prange(2 * chunks):
+            j = np.int64(task)  # not a prange index (see clothsim.kernel_cache)
+            c = _spread(j // 2, chunks)
+            if j % 2 == 0:
+                k0, k1 = c * n_vt_listed // chunks, (c + 1) * n_vt_listed // chunks
+                first[c] = k0
+                found[c] = _activate_vt(q_prev, q, g, k0, k1)
+            else:
+                k0, k1 = c * n_ee_listed // chunks, (c + 1) * n_ee_listed // chunks
+                first[chunks + c] = n_vt_listed + k0
+                found[chunks + c] = _activate_ee(q_prev, q, g, k0, k1, n_vt_listed)
     active, active_ref, active_lambda = sc.active, sc.active_ref, sc.active_lambda
     n = 0
     n_vt = 0
@@ -2193,7 +2215,10 @@ def _first_unsafe(q_prev, q, g, n_vt, n, first) -> int:
     """`_next_unsafe` of the failsafe's first pass over all n listed pairs, searched in parallel
     chunks: the first pair it stops short, n when there is none. The pairs before it are left as
     they are, on any number of threads, so the pass goes on from it one pair after another. Most
-    substeps stop no vertex: the pass is then this search alone."""
+    substeps stop no vertex: the pass is then this search alone. Fewer than FAILSAFE_PARALLEL_MIN
+    pairs are searched in one pass on the calling thread."""
+    if n < FAILSAFE_PARALLEL_MIN:
+        return _next_unsafe(q_prev, q, g, np.int64(0), n, n_vt, first, first)[0]
     chunks = _FAILSAFE_CHUNKS
     found = np.empty(chunks, np.int64)
     for i in prange(chunks):
