@@ -723,7 +723,7 @@ def test_parallel_activation_and_failsafe_search_equal_one_pass_over_the_lists()
     assert got == (k_vt, k_vt + k_ee) and k_vt > 0 and k_ee > 0
     assert np.array_equal(active, a.active[rows]) and np.array_equal(ref, a.active_ref[rows])
     a.failsafe_pass[:] = 0
-    n, first = np.int64(n_vt + n_ee), np.int64(1)
+    first = np.int64(1)
     for end in (q, q_prev + [0.0, 0.001, 0.0]):  # into contact; the whole cloth up, nothing to stop
         while not _ensure_lists(q_prev, end, sc.arrays):
             assert sc.needs_retry()

@@ -1844,11 +1844,11 @@ def _activate(q_prev, q, sc) -> tuple[int, int]:
 
     The chunks of each list are tested in parallel, each into the rows of its own pairs
     (`_activate_vt`, `_activate_ee`), and then moved down, in chunk order, to follow one another:
-    the order of the lists, whatever the thread count. Lists of fewer than ACTIVATE_PARALLEL_MIN
-    pairs are each one chunk, on the calling thread (the same rows). Measured on the lecture at 64 x 64, two
+    the order of the lists, whatever the thread count. Measured on the lecture at 64 x 64, two
     threads, against the serial loop it replaced: 0.63 of the time at frame 11 (29 thousand pairs
     listed, 7 thousand active), 0.70-0.79 at frames 30 and 45 (4-6 thousand listed); the whole
-    lecture 0.98 (compare_builds, bitwise equal)."""
+    lecture 0.98 (compare_builds, bitwise equal). Lists of fewer than ACTIVATE_PARALLEL_MIN pairs
+    in all are each one chunk, on the calling thread (the same rows)."""
     g = _pair_arrays(sc)
     n_vt_listed, n_ee_listed = sc.counts[_VT_COUNT], sc.counts[_EE_COUNT]
     chunks = _ACTIVATE_CHUNKS
