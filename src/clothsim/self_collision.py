@@ -853,7 +853,8 @@ def _bucket_pairs(g, order, p0, p1, vt0, vt1, ee0, ee1) -> tuple[int, int]:
         # Group pairs with an empty partner group, and triangles that found no partner, are passed
         # over before their setup: on the lecture at 64 x 64 at rest, 34 of the 85 thousand scans
         # of a rebuild had no partner group, and the other 51 thousand found 36 thousand partners
-        # in all.
+        # in all. The same pairs in the same order; the search alone on one thread 0.89-0.95 of
+        # the time (the lecture at rest and at its impact, the pile at rest).
         for m1 in range(8):
             for m2 in range(m1, 8):
                 if m1 | m2 != 7 or group_start[m2 + 1] == group_start[m2]:
