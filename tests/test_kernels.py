@@ -36,8 +36,10 @@ from clothsim.solvers.common import (
 )
 from clothsim.solvers.xpbd import (
     STENCIL_PARALLEL_MIN,
-    STENCIL_TASK_ROWS,
+    STENCIL_ROW_COLORS,
+    STENCIL_TILE_ROWS,
     XPBDSolver,
+    skewed_rows,
     solve_distance_constraints,
     solve_distance_stencil,
 )
@@ -488,16 +490,17 @@ def test_xpbd_grid_stencil_equals_the_block_layout(precision, shape):
     """Three Gauss-Seidel sweeps of the grid stencil against the model's blocks, the layout that
     the reference above checks: both sweep the same springs in the same colour order, with the
     same arithmetic per spring, so they agree to rounding (`_tolerances`). 260 x 140: an even nx
-    (runs along x over several rows), colours of more than STENCIL_PARALLEL_MIN springs (rows in
-    parallel tasks, the last one short); 61 x 37: an odd nx, one row per run, the colours along x
-    in parallel tasks and the others (fewer than STENCIL_PARALLEL_MIN springs) on the calling
-    thread; 2 x 5: one spring per row along x, all on the calling thread."""
+    (runs along x over several rows), in parallel tiles, the last of them longer; 61 x 37: an odd
+    nx (one row per run) and an odd nz, in two tiles; 2 x 5: one spring per row along x, on the
+    calling thread."""
     model, q, q_prev = _jittered_grid(shape, precision)
     nx, nz = shape
     if shape == (260, 140):
-        assert (nz // 2) * nx >= STENCIL_PARALLEL_MIN and (nz // 2) % STENCIL_TASK_ROWS != 0
+        assert nx * nz >= STENCIL_PARALLEL_MIN and nz % STENCIL_TILE_ROWS != 0
     if shape == (61, 37):
-        assert nz * nx >= STENCIL_PARALLEL_MIN > (nz // 2) * nx
+        assert nx * nz >= STENCIL_PARALLEL_MIN and nz // STENCIL_TILE_ROWS == 2
+    if shape == (2, 5):
+        assert nx * nz < STENCIL_PARALLEL_MIN
     dt = 1.0 / 900
     blocks = q.copy()
     lam_blocks = np.zeros(model.spring_count, model.dtype)
@@ -547,11 +550,17 @@ def test_grid_colours_share_no_particle(shape):
         assert len(np.unique(springs)) == springs.size
 
 
-def test_xpbd_grid_stencil_gives_the_same_bits_on_one_thread_and_several():
-    """The rows of a colour share no particle and each runs in a fixed order, so the parallel
-    tasks give bitwise what one thread gives, and so does the serial path (parallel=False: every
-    colour in one call, no parallel launch)."""
-    model, q, q_prev = _jittered_grid((260, 140), "float32")
+@pytest.mark.parametrize("shape", [(260, 140), (61, 37), (64, 32), (48, 47)])
+def test_xpbd_grid_stencil_gives_the_same_bits_on_one_thread_and_several(shape):
+    """The tiles of a sweep and then its seams give each spring the positions that the sweep
+    colour by colour gives it, and the rows of a colour share no particle, so the parallel tiles
+    give bitwise what one thread gives, and so does the serial path (parallel=False: the colours
+    one after another in one call, no parallel launch). 64 x 32: two tiles of 16 rows, whose
+    seam's margins reach the grid's first and last rows' neighbours; 48 x 47: two tiles, the
+    second 31 rows. Tiles of at least 2 STENCIL_ROW_COLORS rows keep two seams apart."""
+    model, q, q_prev = _jittered_grid(shape, "float32")
+    assert shape[0] * shape[1] >= STENCIL_PARALLEL_MIN and shape[1] >= 2 * STENCIL_TILE_ROWS
+    assert STENCIL_TILE_ROWS >= 2 * STENCIL_ROW_COLORS
     threads = numba.get_num_threads()
     results = []
     try:
@@ -562,6 +571,22 @@ def test_xpbd_grid_stencil_gives_the_same_bits_on_one_thread_and_several():
     finally:
         numba.set_num_threads(threads)
     assert results[0] == results[1] == results[2]
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("length", [1, 15, 16, 4097, 16385])
+def test_skewed_rows_begin_on_cache_lines_an_odd_number_apart(dtype, length):
+    """Every row of `skewed_rows` begins on a 64-byte line, the rows an odd number of lines apart:
+    the first elements of 64 consecutive rows fall in 64 different sets of a cache with 64 sets
+    of 64-byte lines."""
+    a = skewed_rows(3, length, dtype)
+    assert a.flags.c_contiguous and a.shape[0] == 3 and a.shape[1] >= length and not a.any()
+    assert a.ctypes.data % 64 == 0
+    lines, rest = divmod(a.strides[0], 64)
+    assert rest == 0 and lines % 2 == 1
+    assert a.shape[1] * a.itemsize - length * a.itemsize < 2 * 64
+    sets = {(k * a.strides[0] // 64) % 64 for k in range(64)}
+    assert len(sets) == 64
 
 
 def test_xpbd_uses_the_stencil_for_a_grid_and_blocks_for_a_mesh():

@@ -81,8 +81,11 @@ __all__ = [
     "PARALLEL_MIN_BENDING",
     "STENCIL_DIRECTIONS",
     "STENCIL_PARALLEL_MIN",
+    "STENCIL_ROW_COLORS",
     "STENCIL_TASK_ROWS",
+    "STENCIL_TILE_ROWS",
     "distance_stencil",
+    "skewed_rows",
 ]
 
 XPBD_SUBSTEP_RATE = 900.0
@@ -113,18 +116,24 @@ STENCIL_DIRECTIONS = 4
 (stretch along x and z, the two shear diagonals)."""
 
 STENCIL_PARALLEL_MIN = 2048
-"""A colour of the grid stencil with fewer springs (counted as rows times nx) runs on the calling
-thread; so does the copy into rows of a cloth with fewer particles. Where a colour's work is as
-short as a parallel launch, the launch does not pay, and how short that is depends on the machine.
-Measured, two sweeps on two threads against the colours all serial, alternated in one process on
-the lecture's state at frame 20: on a 2 GHz two-core EPYC (Zen 1), where two sweeps at 64 x 64
-take 0.4 ms, 0.76-0.81 of the time at 64 x 64 (every colour parallel from 2048 springs; 0.90
-with only the colours of 4096 parallel) and 0.64-0.75 at 128 x 128; on a faster two-core machine
-(0.12 ms for two sweeps at 64 x 64) parallel colours at 64 x 64 had taken 131-146 us against
-121-126 us."""
+"""A grid cloth with fewer particles runs the stencil's sweeps, and the copy into rows, on the
+calling thread: where the work between two launches is as short as a launch, the launch does not
+pay, and how short that is depends on the machine. Measured, two sweeps on two threads against
+one thread, alternated in one process on the lecture's state at frame 20: on a 2 GHz two-core
+EPYC (Zen 1), with a parallel launch per colour, 0.76-0.81 of the time at 64 x 64 and 0.64-0.75
+at 128 x 128; on a 2.45 GHz two-core EPYC (Zen 3), in tiles (two launches a sweep), 0.65 at
+64 x 64 and 0.55 at 128 x 128."""
 
 STENCIL_TASK_ROWS = 8
-"""Rows of one stencil colour per parallel work item."""
+"""Rows that a run along x of the grid stencil spans (`_stencil_color`)."""
+
+STENCIL_ROW_COLORS = 2 * (STENCIL_DIRECTIONS - 1)
+"""The stencil's colours of springs between two rows (along z and the two diagonals, each from
+even and from odd rows), which follow the two along x in a sweep."""
+
+STENCIL_TILE_ROWS = 16
+"""Grid rows of a tile of the stencil's parallel sweep (`solve_distance_stencil`); the last tile
+takes the rows left over. At least 2 STENCIL_ROW_COLORS, so that two edges' seams share no row."""
 
 
 @njit(cache=True, error_model="numpy", fastmath=FUSED_MULTIPLY_ADD)
@@ -254,6 +263,26 @@ def distance_stencil(model) -> tuple[np.ndarray, ...] | None:
         STENCIL_DIRECTIONS,
         model.dtype,
     )
+
+
+def skewed_rows(count: int, length: int, dtype) -> np.ndarray:
+    """A C-contiguous (count, width) array of zeros, width >= length, whose rows begin on cache
+    lines (64 bytes) an odd number of lines apart. A loop that reads element i of several rows
+    then finds them in different sets of the L1 cache (64 sets of 64-byte lines, 4 KiB a way),
+    wherever the allocator puts the array; separate arrays of one size each begin wherever it put
+    them, and where a dozen of them begin at one offset in a page, element i of each falls in
+    one set, more of them than the cache has ways. Measured, two sweeps of the grid stencil on
+    one thread on the lecture's state, alternated in one process: separate arrays that all began
+    at one offset in a page took 1.18x the time at 64 x 64 and 1.21x at 128 x 128, separate
+    arrays at offsets a quarter page apart 1.00-1.02x."""
+    item = np.dtype(dtype).itemsize
+    per_line = 64 // item
+    lines = -(-length // per_line)
+    lines += 1 - lines % 2
+    width = lines * per_line
+    raw = np.zeros(count * width + per_line, dtype)
+    start = (-(raw.ctypes.data // item)) % per_line
+    return raw[start : start + count * width].reshape(count, width)
 
 
 @njit(cache=True, error_model="numpy", fastmath=FUSED_MULTIPLY_ADD, inline="always")
@@ -402,6 +431,74 @@ def _stencil_task(rows, rest, stiffness, lambdas, work, task, s, parity, r0, r1,
     )
 
 
+@njit(cache=True, inline="always")
+def _pair_range(lo, hi, parity):
+    """The r with lo <= parity + 2 r <= hi, as range(r0, r1)."""
+    return (lo - parity + 1) // 2, (hi - parity) // 2 + 1
+
+
+@njit(cache=True)
+def _stencil_tile(rows, rest, stiffness, lambdas, work, task, a, b, nz, nx, gamma, inv_dt2, first):
+    """The first stage of a sweep (`solve_distance_stencil`) on the tile of grid rows a:b: the
+    springs along x in its rows, from even and then from odd columns, then each colour c of the
+    springs between two rows (direction 1 + c // 2, rows j and j + 1 for j of parity c % 2) on
+    the rows j of the tile that are at least c rows from an inner edge of the tile (no such
+    margin at the grid's first and last rows). Each of these springs sees what the sweep in
+    colour order would have given it: every earlier spring that shares a particle with it is
+    either the tile's, before it, or none of them is."""
+    x_axis = np.int64(0)  # not a constant (see clothsim.kernel_cache)
+    for p in range(2):
+        _stencil_task(rows, rest, stiffness, lambdas, work, task, x_axis, p, a, b, nx, gamma, inv_dt2, first)
+    for c in range(STENCIL_ROW_COLORS):
+        lo = a + c if a > 0 else a
+        hi = b - 2 - c if b < nz else nz - 2
+        r0, r1 = _pair_range(lo, hi, c % 2)
+        if r0 < r1:
+            _stencil_task(
+                rows,
+                rest,
+                stiffness,
+                lambdas,
+                work,
+                task,
+                1 + c // 2,
+                c % 2,
+                r0,
+                r1,
+                nx,
+                gamma,
+                inv_dt2,
+                first,
+            )
+
+
+@njit(cache=True)
+def _stencil_seam(rows, rest, stiffness, lambdas, work, task, edge, nz, nx, gamma, inv_dt2, first):
+    """The second stage of a sweep: the springs between two rows that `_stencil_tile` left at the
+    edge between two tiles (row `edge` begins the upper tile), each colour c on the rows j with
+    edge - 1 - c <= j <= edge - 1 + c, in colour order. Two edges' seams share no particle
+    (tiles have at least STENCIL_TILE_ROWS rows)."""
+    for c in range(STENCIL_ROW_COLORS):
+        r0, r1 = _pair_range(max(edge - 1 - c, 0), min(edge - 1 + c, nz - 2), c % 2)
+        if r0 < r1:
+            _stencil_task(
+                rows,
+                rest,
+                stiffness,
+                lambdas,
+                work,
+                task,
+                1 + c // 2,
+                c % 2,
+                r0,
+                r1,
+                nx,
+                gamma,
+                inv_dt2,
+                first,
+            )
+
+
 @njit(cache=True)
 def _state_to_rows(q, q_prev, inv_mass, rows, start, end):
     """rows[0:3] = q, rows[3:6] = q_prev (structure of arrays), rows[6] = inv_mass, for the
@@ -424,15 +521,22 @@ def solve_distance_stencil(
     q, q_prev, inv_mass, rows, rest, stiffness, lambdas, work, nx, iterations, damping_time, dt, parallel
 ):
     """`solve_distance_constraints` for a grid cloth with nx particles along x, in the stencil
-    layout (`distance_stencil`: rest, stiffness and the multipliers lambdas are (4, V)).
+    layout (`distance_stencil`: rest, stiffness and the multipliers lambdas are (4, >= V)).
 
     The springs are swept in the model's colour order (`clothsim.model.grid_spring_colors`):
-    direction s from even, then odd columns (s = 0) or rows; every colour is a set of whole rows,
-    which run in groups of STENCIL_TASK_ROWS in parallel when the colour has STENCIL_PARALLEL_MIN
-    springs or more and parallel is True (else on the calling thread, as in
-    `solve_distance_constraints`). rows (7, V + 1): scratch for the positions as structure of
+    direction s from even, then odd columns (s = 0) or rows; every colour is a set of whole rows.
+    With parallel True and STENCIL_PARALLEL_MIN particles or more, a sweep runs in two parallel
+    loops instead of one per colour: first each tile of STENCIL_TILE_ROWS grid rows takes all
+    eight colours in order on its rows, less a margin at its inner edges that grows by a row with
+    each colour of springs between two rows (`_stencil_tile`), then each edge between two tiles
+    the springs left about it, colour by colour (`_stencil_seam`). A spring then sees exactly the
+    positions that the sweep colour by colour gives it (every earlier spring that shares a
+    particle with it has run, no later one has), so the result is bitwise that of the serial
+    sweep, on any number of threads (time skewing of a stencil's steps, in trapezoidal tiles).
+    Otherwise the colours run one after another on the calling thread, as in
+    `solve_distance_constraints`. rows (7, >= V + 1): scratch for the positions as structure of
     arrays (`_state_to_rows`, copied in chunks of STENCIL_PARALLEL_MIN particles); work
-    (tasks, 4, STENCIL_TASK_ROWS nx): each task's projections.
+    (tasks, 4, >= STENCIL_TASK_ROWS nx): the projections of each tile and of each seam.
     """
     real = q.dtype.type
     gamma = real(damping_time / dt)
@@ -449,23 +553,46 @@ def solve_distance_stencil(
         for chunk in prange(chunks):
             end = min(n, (chunk + 1) * STENCIL_PARALLEL_MIN)
             _state_to_rows(q, q_prev, inv_mass, rows, chunk * STENCIL_PARALLEL_MIN, end)
+    tiles = max(nz // STENCIL_TILE_ROWS, 1) if parallel and n >= STENCIL_PARALLEL_MIN else 1
     for sweep in range(iterations):
         first = sweep == 0
-        for color in range(2 * STENCIL_DIRECTIONS):
-            s, parity = color // 2, color % 2
-            count = nz if s == 0 else (nz - parity) // 2
-            if not parallel or count * nx < STENCIL_PARALLEL_MIN:
-                _stencil_task(
-                    rows, rest, stiffness, lambdas, work, z, s, parity, z, count, nx, gamma, inv_dt2, first
-                )
-                continue
-            for task in prange((count + STENCIL_TASK_ROWS - 1) // STENCIL_TASK_ROWS):
-                t = np.int64(task)
-                r0 = t * STENCIL_TASK_ROWS
-                r1 = min(count, r0 + STENCIL_TASK_ROWS)
-                _stencil_task(
-                    rows, rest, stiffness, lambdas, work, t, s, parity, r0, r1, nx, gamma, inv_dt2, first
-                )
+        if tiles == 1:
+            _stencil_tile(rows, rest, stiffness, lambdas, work, z, z, nz, nz, nx, gamma, inv_dt2, first)
+            continue
+        for tile in prange(tiles):
+            t = np.int64(tile)
+            b = nz if t == tiles - 1 else (t + 1) * STENCIL_TILE_ROWS
+            _stencil_tile(
+                rows,
+                rest,
+                stiffness,
+                lambdas,
+                work,
+                t,
+                t * STENCIL_TILE_ROWS,
+                b,
+                nz,
+                nx,
+                gamma,
+                inv_dt2,
+                first,
+            )
+        for seam in prange(tiles - 1):
+            t = np.int64(seam)
+            _stencil_seam(
+                rows,
+                rest,
+                stiffness,
+                lambdas,
+                work,
+                t,
+                (t + 1) * STENCIL_TILE_ROWS,
+                nz,
+                nx,
+                gamma,
+                inv_dt2,
+                first,
+            )
     if chunks == 1:
         _rows_to_state(rows, q, z, n)
     else:
@@ -757,13 +884,20 @@ class XPBDSolver(Solver):
             nx, nz = model.grid_shape
             _, rest, stiffness = stencil
             tasks = (nz + STENCIL_TASK_ROWS - 1) // STENCIL_TASK_ROWS
+            # The positions' rows, then rest lengths, stiffnesses and multipliers, one row per
+            # direction, in one array of skewed rows (`skewed_rows`).
+            d = STENCIL_DIRECTIONS
+            rows = skewed_rows(7 + 3 * d, n + 1, dtype)
+            rows[7 : 7 + d, :n] = rest
+            rows[7 + d : 7 + 2 * d, :n] = stiffness
+            work = skewed_rows(4 * tasks, STENCIL_TASK_ROWS * nx, dtype)
             self._stencil = (
                 nx,
-                np.zeros((7, n + 1), dtype),
-                rest,
-                stiffness,
-                np.zeros((STENCIL_DIRECTIONS, n), dtype),
-                np.zeros((tasks, 4, STENCIL_TASK_ROWS * nx), dtype),
+                rows[:7],
+                rows[7 : 7 + d],
+                rows[7 + d : 7 + 2 * d],
+                rows[7 + 2 * d :],
+                work.reshape(tasks, 4, work.shape[1]),
             )
         else:
             self.layout = "blocks"
