@@ -555,9 +555,10 @@ def test_xpbd_grid_stencil_gives_the_same_bits_on_one_thread_and_several(shape):
     """The tiles of a sweep and then its seams give each spring the positions that the sweep
     colour by colour gives it, and the rows of a colour share no particle, so the parallel tiles
     give bitwise what one thread gives, and so does the serial path (parallel=False: the colours
-    one after another in one call, no parallel launch). 64 x 32: two tiles of 16 rows, whose
-    seam's margins reach the grid's first and last rows' neighbours; 48 x 47: two tiles, the
-    second 31 rows. Tiles of at least 2 STENCIL_ROW_COLORS rows keep two seams apart."""
+    one after another in one call, no parallel launch). 260 x 140: eight tiles, six of them with
+    two inner edges; 61 x 37: an odd nx and nz; 64 x 32: two tiles of 16 rows, the fewest
+    particles that run in tiles; 48 x 47: two tiles, the second 31 rows. Tiles of at least
+    2 STENCIL_ROW_COLORS rows keep two seams apart."""
     model, q, q_prev = _jittered_grid(shape, "float32")
     assert shape[0] * shape[1] >= STENCIL_PARALLEL_MIN and shape[1] >= 2 * STENCIL_TILE_ROWS
     assert STENCIL_TILE_ROWS >= 2 * STENCIL_ROW_COLORS

@@ -444,8 +444,8 @@ def _stencil_tile(rows, rest, stiffness, lambdas, work, task, a, b, nz, nx, gamm
     springs between two rows (direction 1 + c // 2, rows j and j + 1 for j of parity c % 2) on
     the rows j of the tile that are at least c rows from an inner edge of the tile (no such
     margin at the grid's first and last rows). Each of these springs sees what the sweep in
-    colour order would have given it: every earlier spring that shares a particle with it is
-    either the tile's, before it, or none of them is."""
+    colour order would give it: the earlier springs that share a particle with it are the tile's
+    and have run, and no later one has."""
     x_axis = np.int64(0)  # not a constant (see clothsim.kernel_cache)
     for p in range(2):
         _stencil_task(rows, rest, stiffness, lambdas, work, task, x_axis, p, a, b, nx, gamma, inv_dt2, first)
