@@ -12,7 +12,10 @@ builds' positions after two sweeps are bitwise equal.
     python benchmarks/compare_stencil.py aba8afa --sizes 48 64 256
 
 The revision is unpacked and its kernels cached as in `compare_builds.py`. Its
-`solve_distance_stencil` must take the arguments the working tree's does.
+`solve_distance_stencil` must take the arguments the working tree's does. Run it against HEAD
+first (A/A) for the noise floor: seen here 0.99-1.03, and once 0.87-0.94 on both lines, in the
+run that compiled the revision's kernels. Where a change leaves the calling thread's path alone,
+that line is the control of the run: trust the parallel line only when the control is near 1.
 """
 
 from __future__ import annotations
