@@ -239,11 +239,13 @@ def detect_contacts(colliders, q, q_pred, thickness, contact_particle, contact_c
 
     colliders: `ColliderArrays`; q, q_pred: positions at the start of the substep and predicted
     [m], (V, 3); thickness: the cloth's collision thickness [m]. Fills contact_particle,
-    contact_collider (sorted by particle) and contact_count.
+    contact_collider (sorted by particle) and contact_count. contact_collider (capacity V times
+    the colliders, `Contacts.allocate`) first holds a flag per pair, which the compaction then
+    overwrites from the front, each entry after its flag was read: no scratch is allocated.
     """
     n = q.shape[0]
     count_c = colliders.kind.shape[0]
-    flags = np.zeros(n * count_c, np.uint8)
+    flags = contact_collider
     still = still_colliders(colliders.params)
     for chunk in prange((n + CHUNK_SIZE - 1) // CHUNK_SIZE):
         stack = query_stack()
@@ -265,11 +267,10 @@ def detect_contacts(colliders, q, q_pred, thickness, contact_particle, contact_c
                     )
                     move = math.sqrt((b0 - a0) ** 2 + (b1 - a1) ** 2 + (b2 - a2) ** 2)
                 limit = reach + move + CONTACT_MARGIN_FACTOR * (reach + move)
-                if shape_within(colliders, c, b0, b1, b2, limit, stack):
-                    flags[i * count_c + c] = 1
+                flags[i * count_c + c] = shape_within(colliders, c, b0, b1, b2, limit, stack)
     count = 0
     for k in range(n * count_c):
-        if flags[k]:
+        if flags[k]:  # read before row count <= k is written
             contact_particle[count] = k // count_c
             contact_collider[count] = k % count_c
             count += 1
