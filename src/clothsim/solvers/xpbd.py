@@ -431,45 +431,34 @@ def _stencil_task(rows, rest, stiffness, lambdas, work, task, s, parity, r0, r1,
     )
 
 
-@njit(cache=True, inline="always")
-def _pair_range(lo, hi, parity):
-    """The r with lo <= parity + 2 r <= hi, as range(r0, r1)."""
-    return (lo - parity + 1) // 2, (hi - parity) // 2 + 1
+@njit(cache=True)
+def _stencil_row_color(rows, rest, stiffness, lambdas, work, task, c, lo, hi, nx, gamma, inv_dt2, first):
+    """Colour c of the springs between two rows (direction 1 + c // 2, rows j and j + 1 for j of
+    parity c % 2) on the rows j with lo <= j <= hi (`_stencil_task` on the r with
+    j = parity + 2 r)."""
+    parity = c % 2
+    r0, r1 = (lo - parity + 1) // 2, (hi - parity) // 2 + 1
+    if r0 < r1:
+        _stencil_task(
+            rows, rest, stiffness, lambdas, work, task, 1 + c // 2, parity, r0, r1, nx, gamma, inv_dt2, first
+        )
 
 
 @njit(cache=True)
 def _stencil_tile(rows, rest, stiffness, lambdas, work, task, a, b, nz, nx, gamma, inv_dt2, first):
     """The first stage of a sweep (`solve_distance_stencil`) on the tile of grid rows a:b: the
     springs along x in its rows, from even and then from odd columns, then each colour c of the
-    springs between two rows (direction 1 + c // 2, rows j and j + 1 for j of parity c % 2) on
-    the rows j of the tile that are at least c rows from an inner edge of the tile (no such
-    margin at the grid's first and last rows). Each of these springs sees what the sweep in
-    colour order would give it: the earlier springs that share a particle with it are the tile's
-    and have run, and no later one has."""
+    springs between two rows (`_stencil_row_color`) on the rows j of the tile that are at least c
+    rows from an inner edge of the tile (no such margin at the grid's first and last rows). Each
+    of these springs sees what the sweep in colour order would give it: the earlier springs that
+    share a particle with it are the tile's and have run, and no later one has."""
     x_axis = np.int64(0)  # not a constant (see clothsim.kernel_cache)
     for p in range(2):
         _stencil_task(rows, rest, stiffness, lambdas, work, task, x_axis, p, a, b, nx, gamma, inv_dt2, first)
     for c in range(STENCIL_ROW_COLORS):
         lo = a + c if a > 0 else a
         hi = b - 2 - c if b < nz else nz - 2
-        r0, r1 = _pair_range(lo, hi, c % 2)
-        if r0 < r1:
-            _stencil_task(
-                rows,
-                rest,
-                stiffness,
-                lambdas,
-                work,
-                task,
-                1 + c // 2,
-                c % 2,
-                r0,
-                r1,
-                nx,
-                gamma,
-                inv_dt2,
-                first,
-            )
+        _stencil_row_color(rows, rest, stiffness, lambdas, work, task, c, lo, hi, nx, gamma, inv_dt2, first)
 
 
 @njit(cache=True)
@@ -479,24 +468,8 @@ def _stencil_seam(rows, rest, stiffness, lambdas, work, task, edge, nz, nx, gamm
     edge - 1 - c <= j <= edge - 1 + c, in colour order. Two edges' seams share no particle
     (tiles have at least STENCIL_TILE_ROWS rows)."""
     for c in range(STENCIL_ROW_COLORS):
-        r0, r1 = _pair_range(max(edge - 1 - c, 0), min(edge - 1 + c, nz - 2), c % 2)
-        if r0 < r1:
-            _stencil_task(
-                rows,
-                rest,
-                stiffness,
-                lambdas,
-                work,
-                task,
-                1 + c // 2,
-                c % 2,
-                r0,
-                r1,
-                nx,
-                gamma,
-                inv_dt2,
-                first,
-            )
+        lo, hi = max(edge - 1 - c, 0), min(edge - 1 + c, nz - 2)
+        _stencil_row_color(rows, rest, stiffness, lambdas, work, task, c, lo, hi, nx, gamma, inv_dt2, first)
 
 
 @njit(cache=True)
