@@ -2,6 +2,7 @@
 
 - The dihedral angle's analytic gradient against central finite differences.
 - The quadratic bending weights against the geometry of a folding hinge.
+- The flat hinges' bending factors (`flat_bending_factors`) against the XPBD denominator.
 - One XPBD substep and one mass-spring substep of a small cloth touching a sphere, against plain
   NumPy/Python re-implementations in float64: serial Gauss-Seidel in the model's stored order (the
   order the block layout processes the constraints in: blocks of one colour share no particle, so
@@ -39,6 +40,7 @@ from clothsim.solvers.xpbd import (
     STENCIL_ROW_COLORS,
     STENCIL_TILE_ROWS,
     XPBDSolver,
+    flat_bending_factors,
     skewed_rows,
     solve_distance_constraints,
     solve_distance_stencil,
@@ -409,6 +411,43 @@ def test_xpbd_substep_matches_the_reference(precision, stretch_iterations, hinge
         np.testing.assert_allclose(sim.state.particle_qd, v_ref, rtol=0, atol=vtol)
         q = sim.state.particle_q.astype(np.float64)
         qd = sim.state.particle_qd.astype(np.float64)
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_xpbd_substeps_of_changing_length_match_the_reference(precision):
+    """The flat hinges' factors depend on the substep's length (`flat_bending_factors`): a substep
+    of another length than the one before must use its own. Three substeps, of dt, dt / 3 and dt
+    again, each against the reference."""
+    sim, q, qd = _touching_cloth(SolverName.XPBD, precision)
+    dt = sim.frame_dt / sim.substeps
+    for step in (dt, dt / 3, dt):
+        atol, vtol = _tolerances(precision, q, step)
+        x_ref, v_ref = reference_xpbd_substep(sim.model, q, qd, step, sim.solver.stretch_iterations)
+        sim.substep(step)
+        np.testing.assert_allclose(sim.state.particle_q, x_ref, rtol=0, atol=atol)
+        np.testing.assert_allclose(sim.state.particle_qd, v_ref, rtol=0, atol=vtol)
+        q = sim.state.particle_q.astype(np.float64)
+        qd = sim.state.particle_qd.astype(np.float64)
+
+
+def test_flat_bending_factors_give_the_xpbd_denominator_and_skip_what_the_sweep_skips():
+    """scale = w_i k_i and inv_den = 1 / ((1 + gamma) sum_i w_i k_i^2 + 1 / (k dt^2)) for a flat
+    hinge; inv_den = 0 for a hinge that is not flat, has no stiffness or has only pinned
+    vertices."""
+    indices = np.array([[0, 1, 2, 3]] * 4)
+    weights = np.array([[1.0, 2.0, -1.5, -1.5]] * 3 + [[0.0, 0.0, 0.0, 0.0]])
+    stiffness = np.array([2e-3, 0.0, 2e-3, 2e-3])
+    inv_mass = np.array([10.0, 20.0, 30.0, 40.0])
+    dt, damping_time = 1e-3, 2e-4
+    scale, inv_den = flat_bending_factors(indices, inv_mass, weights, stiffness, damping_time, dt, np.float64)
+    np.testing.assert_array_equal(scale[0], inv_mass * weights[0])
+    gamma = damping_time / dt
+    expected = 1.0 / ((1.0 + gamma) * np.sum(inv_mass * weights[0] ** 2) + 1.0 / (2e-3 * dt * dt))
+    assert inv_den[0] == pytest.approx(expected, rel=1e-15)
+    assert inv_den[1] == 0.0  # no stiffness
+    assert inv_den[3] == 0.0  # not flat: the dihedral branch
+    pinned = flat_bending_factors(indices, np.zeros(4), weights, stiffness, damping_time, dt, np.float32)
+    assert pinned[1].dtype == np.float32 and not pinned[1].any()
 
 
 @pytest.mark.parametrize("precision", ["float64", "float32"])

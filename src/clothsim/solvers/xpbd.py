@@ -19,6 +19,11 @@ are projected in one loop with unit strides and applied in others, all compiled 
 (two sweeps, one thread, in one process): 2.3x faster than the blocks at 64 x 64 (0.29 -> 0.12 ms)
 and 2.3x at 256 x 256.
 
+A flat hinge's bending constraint is linear (`bending_blocks`), so its multiplier's denominator
+and the scales by which it moves its four vertices depend only on the model and the substep's
+length: they are computed once per length (`flat_bending_factors`), and the sweep gathers no
+inverse masses and divides nothing for such a hinge.
+
 Why the defaults. For every preset the cloth is far stiffer than one Gauss-Seidel sweep can
 resolve (alpha~ = 1 / (k dt^2) is ~1e-3 of the inverse masses), so the stretch that remains is
 the sweeps' non-convergence, not the material's compliance: after the impact on the sphere the
@@ -85,6 +90,7 @@ __all__ = [
     "STENCIL_TASK_ROWS",
     "STENCIL_TILE_ROWS",
     "distance_stencil",
+    "flat_bending_factors",
     "skewed_rows",
 ]
 
@@ -573,18 +579,56 @@ def solve_distance_stencil(
             _rows_to_state(rows, q, chunk * STENCIL_PARALLEL_MIN, min(n, (chunk + 1) * STENCIL_PARALLEL_MIN))
 
 
+def flat_bending_factors(indices, inv_mass, weights, stiffness, damping_time, dt, dtype):
+    """The factors of the flat hinges' quadratic bending in substeps of dt [s], which depend only on
+    the model and dt (`bending_blocks`): scale (B, 4), w_i k_i (each vertex's inverse mass times
+    its bending weight), and inv_den (B,), 1 / ((1 + gamma) sum_i w_i k_i^2 + alpha~) with
+    gamma = damping_time / dt and alpha~ = 1 / (k dt^2): the denominator of `xpbd_delta_lambda`,
+    the same for the three components. inv_den is 0 for each hinge that the quadratic branch
+    passes over: not flat (a zero row of weights), of zero stiffness, or with all four vertices
+    pinned. Computed in float64 and rounded once to dtype.
+
+    Measured against computing them in the sweep, alternated in one process on the lecture's
+    state at frame 20 (the same arrays): the bending sweep 0.82-0.84 of the time at 64 x 64 and
+    at 128 x 128, on one thread and on two; the positions agree to float32 rounding (4e-9 m)."""
+    indices = np.asarray(indices, np.int64).reshape(-1, 4)
+    weights = np.asarray(weights, np.float64).reshape(-1, 4)
+    k = np.asarray(stiffness, np.float64)
+    scale = np.asarray(inv_mass, np.float64)[indices] * weights
+    weighted = np.sum(scale * weights, axis=1)
+    flat = (weights[:, 2] != 0.0) & (k > 0.0) & (weighted > 0.0)
+    gamma = damping_time / dt
+    den = (1.0 + gamma) * weighted + 1.0 / (np.where(flat, k, 1.0) * dt * dt)
+    inv_den = np.where(flat, 1.0 / np.where(flat, den, 1.0), 0.0)
+    return scale.astype(dtype), inv_den.astype(dtype)
+
+
 @njit(cache=True, error_model="numpy", fastmath=FUSED_MULTIPLY_ADD)
 def bending_blocks(
-    q, q_prev, inv_mass, indices, weights, cos_rest, sin_rest, stiffness, gamma, inv_dt2, offsets, b0, b1
+    q,
+    q_prev,
+    inv_mass,
+    indices,
+    weights,
+    flat_scale,
+    flat_inv_den,
+    cos_rest,
+    sin_rest,
+    stiffness,
+    gamma,
+    inv_dt2,
+    offsets,
+    b0,
+    b1,
 ):
     """Gauss-Seidel over the bending constraints of blocks b0:b1 of one colour, interleaved as in
     `distance_blocks`: gather, the constraint and its gradient, `xpbd_delta_lambda`, scatter.
 
     A flat hinge (a nonzero row of weights, `clothsim.model`) has the vector constraint
-    C = sum_i w_i x_i with energy k |C|^2 / 2: its gradient is w_i times the identity, so each
-    component takes `xpbd_delta_lambda` with sum_i w_i^2 / m_i, and x_i moves by w_i / m_i times
-    the vector of multipliers. Any other hinge has C = theta - theta0
-    (`dihedral_angle_and_gradient`).
+    C = sum_i k_i x_i (k_i its weights) with energy k |C|^2 / 2: its gradient is k_i times the
+    identity, so each component takes `xpbd_delta_lambda` with the denominator 1 / flat_inv_den,
+    and x_i moves by flat_scale_i = k_i / m_i times the multiplier (`flat_bending_factors`, for
+    this dt). Any other hinge has C = theta - theta0 (`dihedral_angle_and_gradient`).
     """
     zero = q.dtype.type(0.0)
     longest = 0
@@ -595,27 +639,27 @@ def bending_blocks(
             e = offsets[b] + n
             if e >= offsets[b + 1]:
                 continue
-            k = stiffness[e]
-            if k <= 0.0:
-                continue
             i0, i1, i2, i3 = indices[e, 0], indices[e, 1], indices[e, 2], indices[e, 3]
-            w0, w1, w2, w3 = inv_mass[i0], inv_mass[i1], inv_mass[i2], inv_mass[i3]
-            if w0 + w1 + w2 + w3 == 0.0:
-                continue
-            k0, k1, k2, k3 = weights[e, 0], weights[e, 1], weights[e, 2], weights[e, 3]
-            if k2 != 0.0:
-                gwg = w0 * k0 * k0 + w1 * k1 * k1 + w2 * k2 * k2 + w3 * k3 * k3
-                alpha = inv_dt2 / k
+            h = flat_inv_den[e]
+            if h != 0.0:
+                k0, k1, k2, k3 = weights[e, 0], weights[e, 1], weights[e, 2], weights[e, 3]
+                s0, s1, s2, s3 = flat_scale[e, 0], flat_scale[e, 1], flat_scale[e, 2], flat_scale[e, 3]
                 for d in range(3):
                     c = k0 * q[i0, d] + k1 * q[i1, d] + k2 * q[i2, d] + k3 * q[i3, d]
                     c_dot_dt = c - (
                         k0 * q_prev[i0, d] + k1 * q_prev[i1, d] + k2 * q_prev[i2, d] + k3 * q_prev[i3, d]
                     )
-                    dl = xpbd_delta_lambda(c, gwg, alpha, gamma, c_dot_dt, zero)
-                    q[i0, d] += w0 * k0 * dl
-                    q[i1, d] += w1 * k1 * dl
-                    q[i2, d] += w2 * k2 * dl
-                    q[i3, d] += w3 * k3 * dl
+                    dl = -(c + gamma * c_dot_dt) * h
+                    q[i0, d] += s0 * dl
+                    q[i1, d] += s1 * dl
+                    q[i2, d] += s2 * dl
+                    q[i3, d] += s3 * dl
+                continue
+            k = stiffness[e]
+            if k <= 0.0 or weights[e, 2] != 0.0:  # no stiffness, or a flat hinge of pinned vertices
+                continue
+            w0, w1, w2, w3 = inv_mass[i0], inv_mass[i1], inv_mass[i2], inv_mass[i3]
+            if w0 + w1 + w2 + w3 == 0.0:
                 continue
             x0 = (q[i0, 0], q[i0, 1], q[i0, 2])
             x1 = (q[i1, 0], q[i1, 1], q[i1, 2])
@@ -646,6 +690,8 @@ def solve_bending_constraints(
     inv_mass,
     indices,
     weights,
+    flat_scale,
+    flat_inv_den,
     cos_rest,
     sin_rest,
     stiffness,
@@ -659,6 +705,7 @@ def solve_bending_constraints(
     (V, 3) (`bending_blocks`).
 
     weights: quadratic bending weights (B, 4) [1/m] (`clothsim.model.Model.bend_weights`);
+    flat_scale, flat_inv_den: the flat hinges' factors for this dt (`flat_bending_factors`);
     cos_rest, sin_rest: cos and sin of the rest angles theta0, (B,); stiffness k [N m]; the rest
     as in `solve_distance_constraints`.
     """
@@ -675,6 +722,8 @@ def solve_bending_constraints(
                     inv_mass,
                     indices,
                     weights,
+                    flat_scale,
+                    flat_inv_den,
                     cos_rest,
                     sin_rest,
                     stiffness,
@@ -693,6 +742,8 @@ def solve_bending_constraints(
                 inv_mass,
                 indices,
                 weights,
+                flat_scale,
+                flat_inv_den,
                 cos_rest,
                 sin_rest,
                 stiffness,
@@ -736,6 +787,8 @@ def xpbd_substep(
     stencil_work,
     bend_indices,
     bend_weights,
+    bend_flat_scale,
+    bend_flat_inv_den,
     bend_cos_rest,
     bend_sin_rest,
     bend_stiffness,
@@ -806,6 +859,8 @@ def xpbd_substep(
         inv_mass,
         bend_indices,
         bend_weights,
+        bend_flat_scale,
+        bend_flat_inv_den,
         bend_cos_rest,
         bend_sin_rest,
         bend_stiffness,
@@ -886,6 +941,24 @@ class XPBDSolver(Solver):
         self._bend_indices = model.bend_indices.astype(np.uint32)
         self._bend_cos_rest = np.cos(model.bend_rest_angle).astype(model.dtype)
         self._bend_sin_rest = np.sin(model.bend_rest_angle).astype(model.dtype)
+        self._flat_bending_dt = None
+        self._flat_bending_factors = None
+
+    def _flat_bending(self, model, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """`flat_bending_factors` for substeps of dt, from the model as it is at the first substep
+        of that length (recomputed only when the substep's length changes)."""
+        if self._flat_bending_dt != dt:
+            self._flat_bending_factors = flat_bending_factors(
+                model.bend_indices,
+                model.particle_inv_mass,
+                model.bend_weights,
+                model.bend_stiffness,
+                model.damping_time,
+                dt,
+                model.dtype,
+            )
+            self._flat_bending_dt = dt
+        return self._flat_bending_factors
 
     def default_substeps(self, model, frame_dt: float) -> int:
         return max(1, math.ceil(XPBD_SUBSTEP_RATE * frame_dt - 1e-9))
@@ -915,6 +988,7 @@ class XPBDSolver(Solver):
             *self._stencil,
             self._bend_indices,
             model.bend_weights,
+            *self._flat_bending(model, dt),
             self._bend_cos_rest,
             self._bend_sin_rest,
             model.bend_stiffness,
