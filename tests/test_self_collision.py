@@ -25,6 +25,7 @@ from clothsim.self_collision import (
     CCD_GAP_FACTOR,
     FAILSAFE_PARALLEL_MIN,
     SKIN_COARSE_FACTOR,
+    SKIN_FINE_FACTOR,
     SKIN_GAP_FRACTION,
     SKIN_MIN_FACTOR,
     SelfCollision,
@@ -319,23 +320,26 @@ def _two_sheets(n: int = 8, gap: float = 0.02, size: float = 0.2):
 def test_skin_floor_stays_inside_the_rest_gap_of_the_mesh(n):
     """The smallest half-skin of a 1 m grid of n x n vertices: a right triangle of legs h has the
     altitude h / sqrt 2, the rest distance of a vertex from the triangle across the diagonal, and
-    the reach (thickness plus two half-skins) stays below SKIN_GAP_FRACTION of it wherever the
-    floor is above its minimum; never below half SKIN_MIN_FACTOR thicknesses, never above half
-    SKIN_COARSE_FACTOR."""
+    the reach (thickness plus two half-skins) ends at SKIN_GAP_FRACTION of it where the skin lies
+    between SKIN_MIN_FACTOR and SKIN_COARSE_FACTOR thicknesses, stays below it at the coarse
+    factor, and only where even the smallest skin would reach across is the skin SKIN_FINE_FACTOR
+    thicknesses."""
     topology = grid_cloth((1.0, 1.0), (n, n), (0.0, 0.0, 0.0))
     half = skin_floor(topology.rest_q, topology.tri_indices, THICKNESS)
     low, high = 0.5 * SKIN_MIN_FACTOR * THICKNESS, 0.5 * SKIN_COARSE_FACTOR * THICKNESS
-    assert low <= half <= high
-    altitude = 1.0 / (n - 1) / math.sqrt(2.0)
-    if half > low:
-        assert THICKNESS + 2.0 * half <= SKIN_GAP_FRACTION * altitude * (1.0 + 1e-12)
-    if half < high:
-        assert half == low or THICKNESS + 2.0 * half == pytest.approx(SKIN_GAP_FRACTION * altitude)
-    # 4 mm cotton: the coarse grids get the larger skin, the fine ones keep the smallest
+    gap = SKIN_GAP_FRACTION / (n - 1) / math.sqrt(2.0)
+    if THICKNESS + 2.0 * low > gap:
+        assert half == 0.5 * SKIN_FINE_FACTOR * THICKNESS
+    else:
+        assert low <= half <= high
+        assert THICKNESS + 2.0 * half <= gap * (1.0 + 1e-12)
+        assert half == high or THICKNESS + 2.0 * half == pytest.approx(gap)
+    # 4 mm cotton: the coarse grids get the larger skin, 256 (gap 2.8 mm, below the thickness)
+    # the fine one; in between (the gap 5.6 mm at 128) the reach ends at the gap
     if n <= 64:
         assert half == high
-    elif n >= 96:
-        assert half == low
+    elif n >= 256:
+        assert half == 0.5 * SKIN_FINE_FACTOR * THICKNESS
     else:
         assert low < half < high
 

@@ -100,6 +100,7 @@ __all__ = [
     "SELF_CONTACT_ITERATIONS",
     "SKIN_MIN_FACTOR",
     "SKIN_COARSE_FACTOR",
+    "SKIN_FINE_FACTOR",
     "SKIN_GAP_FRACTION",
     "skin_floor",
     "SKIN_GROWTH",
@@ -118,11 +119,16 @@ __all__ = [
 SELF_CONTACT_ITERATIONS = 2
 """Gauss-Seidel passes over the self-contact pairs per substep."""
 
-SKIN_MIN_FACTOR = 1.0
-"""Smallest skin (twice the half-skin) of a vertex, in multiples of the thickness ..."""
+SKIN_MIN_FACTOR = 0.25
+"""Smallest skin (twice the half-skin) of a vertex, in multiples of the thickness, where it keeps
+the reach short of the mesh's rest gap (`skin_floor`) ..."""
 
 SKIN_COARSE_FACTOR = 1.5
-"""... raised up to this many where the mesh leaves room for it (`skin_floor`)."""
+"""... raised up to this many where the mesh leaves room for it ..."""
+
+SKIN_FINE_FACTOR = 1.0
+"""... and this many on a mesh so fine that even the smallest skin's reach spans the gap: every
+rest neighbour is listed whatever the skin, and a longer one rebuilds less often."""
 
 SKIN_GAP_FRACTION = 0.9
 """`skin_floor` keeps the reach (thickness plus two half-skins) below this fraction of the rest
@@ -2442,31 +2448,40 @@ def vertex_items(tri_indices: np.ndarray, edge_indices: np.ndarray, vertex_count
 
 
 def skin_floor(rest_q: np.ndarray, tri_indices: np.ndarray, thickness: float) -> float:
-    """The smallest half-skin [m] of a vertex: half of SKIN_MIN_FACTOR times the thickness, raised
-    towards half of SKIN_COARSE_FACTOR times it as far as the reach (thickness plus two half-skins)
-    stays below SKIN_GAP_FRACTION of the median triangle altitude at rest. That altitude is the
-    rest distance of the nearest primitives that share no vertex (a vertex across an edge from a
+    """The smallest half-skin [m] of a vertex: the one whose reach (thickness plus two half-skins)
+    is SKIN_GAP_FRACTION of the median triangle altitude at rest, kept between half of
+    SKIN_MIN_FACTOR and half of SKIN_COARSE_FACTOR times the thickness; where even the smallest
+    would reach across, half of SKIN_FINE_FACTOR times the thickness. That altitude is the rest
+    distance of the nearest primitives that share no vertex (a vertex across an edge from a
     triangle: spacing / sqrt 2 on a grid). A longer skin keeps the lists valid for more substeps;
     one that reaches across that gap lists every rest neighbour, which every substep then scans.
 
-    Measured (one run each, alternated): the lecture's first 1.5 s at 64 x 64, 6.4 / 5.0 s with
-    SKIN_MIN_FACTOR everywhere against 5.4 / 4.0 s with 1.5 (rebuilds 509 -> 398) and 5.9 / 5.3 s
-    with 2.0, whose reach crosses the gap (the lists grew from 6.3 to 34 thousand pairs); the
-    pile's first 0.5 s at 64 x 64, self-collision 5.6 -> 4.1 ms per substep (rebuilds 406 -> 236);
-    at 128 x 128, where the gap is narrower than the thickness, 1.5 cost 20 % more (5.4 -> 6.5 ms).
+    Measured (one run each, alternated): the lecture's first 1.5 s at 64 x 64, 6.4 / 5.0 s with a
+    skin of 1.0 thickness everywhere against 5.4 / 4.0 s with 1.5 (rebuilds 509 -> 398) and
+    5.9 / 5.3 s with 2.0, whose reach crosses the gap (the lists grew from 6.3 to 34 thousand
+    pairs); the pile's first 0.5 s at 64 x 64, self-collision 5.6 -> 4.1 ms per substep (rebuilds
+    406 -> 236). A skin shorter than one thickness that keeps the reach short of the gap, against
+    1.0 that lists every rest neighbour: the lecture at 128 x 128 (cotton, 4 mm, gap 5.6 mm), 44
+    frames in 20.1-20.3 s against 38.1-38.4 s (two runs each; at rest 1.2 instead of 183
+    thousand vertex-triangle pairs listed); leather (6 mm) at 64 x 64 (gap 11.1 mm), 59 frames in
+    2.37-2.43 s against 3.37-3.53 s; the pile at 128 x 128, 30.3-30.7 against 26.4-31.6 ms per
+    substep (noise; rebuilds 245 -> 433). Where no skin keeps the reach short of the gap, a short
+    one only rebuilds more often: the pile's first 0.4 s at 256 x 256 (gap 2.8 mm), 269 ms per
+    substep with a quarter of the thickness against 242 with 1.0 (rebuilds 182 -> 313).
     """
-    low = 0.5 * SKIN_MIN_FACTOR * thickness
+    fine = 0.5 * SKIN_FINE_FACTOR * thickness
     if len(tri_indices) == 0:
-        return low
+        return fine
     a, b, c = (rest_q[tri_indices[:, k]] for k in range(3))
     area2 = np.linalg.norm(np.cross(b - a, c - a), axis=1)  # twice the area
     longest = np.max(
         [np.linalg.norm(b - a, axis=1), np.linalg.norm(c - b, axis=1), np.linalg.norm(a - c, axis=1)], axis=0
     )
     altitude = float(np.median(area2 / np.maximum(longest, _TINY)))
-    return float(
-        np.clip(0.5 * (SKIN_GAP_FRACTION * altitude - thickness), low, 0.5 * SKIN_COARSE_FACTOR * thickness)
-    )
+    fit = 0.5 * (SKIN_GAP_FRACTION * altitude - thickness)  # the reach ends at the gap's fraction
+    if fit < 0.5 * SKIN_MIN_FACTOR * thickness:
+        return fine
+    return float(min(fit, 0.5 * SKIN_COARSE_FACTOR * thickness))
 
 
 def pair_buffers(capacity: int) -> dict[str, np.ndarray]:
