@@ -589,8 +589,9 @@ def flat_bending_factors(indices, inv_mass, weights, stiffness, damping_time, dt
     pinned. Computed in float64 and rounded once to dtype.
 
     Measured against computing them in the sweep, alternated in one process on the lecture's
-    state at frame 20 (the same arrays): the bending sweep 0.82-0.84 of the time at 64 x 64 and
-    at 128 x 128, on one thread and on two; the positions agree to float32 rounding (4e-9 m)."""
+    state at frame 20 (the same arrays): the bending sweep 0.78-0.80 of the time at 64 x 64 and
+    at 128 x 128 on two threads, 0.77-0.78 on one; the positions agree to float32 rounding (2e-9 m
+    after a sweep)."""
     indices = np.asarray(indices, np.int64).reshape(-1, 4)
     weights = np.asarray(weights, np.float64).reshape(-1, 4)
     k = np.asarray(stiffness, np.float64)
