@@ -137,7 +137,10 @@ distance between the nearest primitives that share no vertex."""
 SKIN_GROWTH = 4.0
 """A vertex's half-skin, in multiples of its displacement (relative to the cloth's mean motion)
 from the middle of the substep in which the lists are built: they stay valid for about
-(SKIN_GROWTH - 1) / 2 more substeps of the same motion."""
+(SKIN_GROWTH - 1) / 2 more substeps of the same motion. A shorter growth rebuilds more often, a
+longer one lists more pairs at every rebuild: measured on the lecture at 64 x 64 against 4
+(`compare_builds.py`, frames 2-60, two threads), 3 took 1.15x the time (287 rebuilds against
+210), 5 took 1.06x (205) and 6 took 1.07x (183)."""
 
 CCD_GAP_FACTOR = 0.1
 """Continuous detection reports a pair that comes closer than this times the thickness ..."""
