@@ -315,7 +315,7 @@ def test_missing_optional_dependency_exits_2_with_the_install_hint(tmp_path, cap
     assert "pip install" in err and "moderngl" in err and "\n" not in err
 
 
-def test_run_with_video_renders_every_simulated_frame(tmp_path):
+def test_run_with_video_renders_every_simulated_frame(tmp_path, capsys):
     scene_file = tmp_path / "small.toml"
     scene_file.write_text(
         "[simulation]\nduration = 0.1\nfps = 30\n"
@@ -325,6 +325,7 @@ def test_run_with_video_renders_every_simulated_frame(tmp_path):
     )
     out = tmp_path / "small"
     assert main(["run", str(scene_file), "--out", str(out), "--video", "--quiet"]) == 0
+    assert "s of it rendering the video, the simulation alone" in capsys.readouterr().out
     result = load_result(out)
     assert result.frame_count == 4
     video = _frames_of(out / "small.mp4")

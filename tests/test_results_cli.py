@@ -125,6 +125,24 @@ def test_summary_says_when_the_first_frame_compiled_the_kernels():
     assert "compiling" not in summary_line(1, 1 / 30, 90.0, 90.0, "out")  # no other frame to compare
 
 
+def test_summary_gives_the_simulations_own_speed_when_a_video_is_rendered():
+    """`--video` and the demo render every frame as it is simulated: the summary's wall time and
+    real-time factor are the whole command's, and it says how much of it the rendering took and
+    how fast the simulation alone ran (also after a first frame that compiled the kernels)."""
+    from clothsim.cli import summary_line
+
+    line = summary_line(60, 2.0, 3.0, 0.02, "out/sphere", rendering=2.0)
+    assert line == (
+        "clothsim: 60 frames (2.00 s simulated) in 3.00 s, 0.67x real time"
+        " (2.0 s of it rendering the video, the simulation alone 2x real time) -> out/sphere"
+    )
+    cold = summary_line(60, 2.0, 103.0, 100.0, "out/sphere", rendering=2.0)
+    assert "2.0 s of it rendering the video, the simulation alone 0.02x real time; " in cold
+    # 59 frames (1.967 s) in 103 - 2 - 100 = 1 s
+    assert "100.0 s of it in the first frame, compiling the kernels" in cold
+    assert "2x real time after it, not counting the rendering)" in cold
+
+
 def test_cli_overrides_reach_the_result(tmp_path):
     proc = run_cli(
         "run",

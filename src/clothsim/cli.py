@@ -175,12 +175,15 @@ def simulate(scene: Scene, out: str | None, *, quiet: bool, video: bool = False,
     )
 
     first_frame = [0.0]
+    rendering = [0.0]  # seconds spent rendering the frames, which the run's wall time includes
 
     def on_frame(done: int, _total: int) -> None:
         if recorder is not None:
+            rendered = time.perf_counter()
             recorder.add(sim.state.particle_q, sim.time)
+            rendering[0] += time.perf_counter() - rendered
         if done == 1:
-            first_frame[0] = time.perf_counter() - started
+            first_frame[0] = time.perf_counter() - started - rendering[0]
         bar.update(1)
 
     started = time.perf_counter()
@@ -201,22 +204,36 @@ def simulate(scene: Scene, out: str | None, *, quiet: bool, video: bool = False,
     bar.close()
     wall = time.perf_counter() - started
     videos = "".join(f", {p}" for p in recorder.targets) if recorder else ""
-    print(summary_line(total, sim.time, wall, first_frame[0], f"{out_dir}{videos}"))
+    print(summary_line(total, sim.time, wall, first_frame[0], f"{out_dir}{videos}", rendering=rendering[0]))
     return EXIT_OK
 
 
-def summary_line(frames: int, simulated: float, wall: float, first_frame: float, where: str) -> str:
+def summary_line(
+    frames: int, simulated: float, wall: float, first_frame: float, where: str, *, rendering: float = 0.0
+) -> str:
     """The one-line summary of a run of `frames` frames, `simulated` seconds in `wall` seconds, of
-    which the first frame took `first_frame`. When that frame compiled the kernels (see
+    which the first frame's simulation took `first_frame` and rendering the video (`--video`, the
+    demo) took `rendering`. With a video it says how long the rendering took and gives the
+    simulation's own real-time factor; when the first frame compiled the kernels (see
     SLOW_FIRST_FRAME), it says so and gives the real-time factor of the frames after it too."""
     rate = f"{simulated / wall:.2g}x real time" if wall > 0 else "real time factor unknown"
-    rest = wall - first_frame
+    simulating = wall - rendering
+    notes = []
+    if rendering > 0 and simulating > 0:
+        notes.append(
+            f"{rendering:.1f} s of it rendering the video,"
+            f" the simulation alone {simulated / simulating:.2g}x real time"
+        )
+    rest = simulating - first_frame
     if frames > 1 and first_frame > 1.0 and rest > 0 and first_frame > SLOW_FIRST_FRAME * rest / (frames - 1):
         after = simulated * (frames - 1) / frames / rest
-        rate += (
-            f" ({first_frame:.1f} s of it in the first frame, compiling the kernels, which later runs"
-            f" load from the cache; {after:.2g}x real time after it)"
+        notes.append(
+            f"{first_frame:.1f} s of it in the first frame, compiling the kernels, which later runs"
+            f" load from the cache; {after:.2g}x real time after it"
+            + (", not counting the rendering" if rendering > 0 else "")
         )
+    if notes:
+        rate += " (" + "; ".join(notes) + ")"
     return f"clothsim: {frames} frames ({simulated:.2f} s simulated) in {wall:.2f} s, {rate} -> {where}"
 
 
