@@ -20,7 +20,13 @@ import pytest
 
 import clothsim
 from clothsim.scene import Scene, SceneError
-from clothsim.solvers.launch import LAUNCH_PROBE_INTERVAL, LAUNCH_PROBE_INTERVAL_MAX, LaunchChooser
+from clothsim.solvers.launch import (
+    LAUNCH_PROBE_INTERVAL,
+    LAUNCH_PROBE_INTERVAL_MAX,
+    LAUNCH_PROBE_LENGTH,
+    LAUNCH_PROBE_SPARE,
+    LaunchChooser,
+)
 from clothsim.solvers.mass_spring import (
     STENCIL_CHUNK,
     STENCIL_PARALLEL_CHUNKS,
@@ -229,46 +235,74 @@ def test_serial_and_parallel_stencil_give_the_same_bits():
     assert results[0] == results[1]
 
 
-def _chosen_modes(steps: int, cost: dict, change_at: int, changed: dict) -> list[bool]:
+def _chosen_modes(
+    steps: int, cost: dict, change_at: int, changed: dict, rebuild_every: int = 0
+) -> list[bool]:
     """The modes a `LaunchChooser` picks over `steps` substeps that take cost[mode] seconds, and
-    changed[mode] from substep change_at on (synthetic timings)."""
+    changed[mode] from substep change_at on (synthetic timings); with rebuild_every, every
+    rebuild_every-th substep rebuilds the self-collision lists and takes ten times as long."""
     chooser = LaunchChooser(enabled=True)
     modes = []
     for step in range(steps):
         now = cost if step < change_at else changed
         mode = chooser.choose()
-        chooser.record(mode, now[mode])
+        rebuilt = rebuild_every > 0 and step % rebuild_every == 0
+        chooser.record(mode, now[mode] * (10.0 if rebuilt else 1.0), typical=not rebuilt)
         modes.append(mode)
     return modes
+
+
+def _probes_within(substeps: int) -> int:
+    """The most probes that can start in `substeps` substeps once the probes are at least
+    LAUNCH_PROBE_INTERVAL apart (each probe runs LAUNCH_PROBE_LENGTH substeps)."""
+    return substeps // (LAUNCH_PROBE_INTERVAL + LAUNCH_PROBE_LENGTH) + 1
 
 
 def test_launch_chooser_follows_the_faster_mode():
     """Synthetic timings: parallel 1 ms and serial 3 ms, then the parallel launches stall (8 ms)."""
     modes = _chosen_modes(400, {True: 1e-3, False: 3e-3}, 200, {True: 8e-3, False: 3e-3})
-    # mostly parallel while it is faster (one probe of the other mode every LAUNCH_PROBE_INTERVAL)
-    assert sum(modes[20:200]) >= 180 - 180 // LAUNCH_PROBE_INTERVAL - 1
+    # mostly parallel while it is faster (a probe of the other mode now and then)
+    assert sum(modes[20:200]) >= 180 - LAUNCH_PROBE_LENGTH * _probes_within(180)
     # serial within a few substeps of the stall, apart from the probes
-    assert sum(modes[220:400]) <= 180 // LAUNCH_PROBE_INTERVAL + 1
+    assert modes[200 + LAUNCH_PROBE_LENGTH + 1 :].count(True) <= LAUNCH_PROBE_LENGTH * _probes_within(200)
+    assert sum(modes[200:220]) <= 2 * LAUNCH_PROBE_LENGTH
     assert LaunchChooser(enabled=False).choose() is False
 
 
-def test_launch_chooser_keeps_probing_a_mode_that_is_close():
-    """Parallel 1.0 ms against serial 1.2 ms is within the noise of a shared machine: the serial
-    probes stay LAUNCH_PROBE_INTERVAL substeps apart instead of thinning out."""
-    cost = {True: 1.0e-3, False: 1.2e-3}
-    modes = _chosen_modes(3200, cost, 3200, cost)
-    assert sum(not m for m in modes[4:]) == pytest.approx(3196 / LAUNCH_PROBE_INTERVAL, abs=2)
+def test_launch_chooser_is_not_misled_by_the_substeps_that_rebuild():
+    """Parallel 1 ms against serial 1.3 ms, and every fifth substep rebuilds the self-collision
+    lists (ten times as long, in either mode). Timed with the others, a rebuild in the mode in
+    use made a probe of the slower one look faster; left out, the probes keep losing and thin
+    out (at most the probes of doubling intervals from LAUNCH_PROBE_INTERVAL on)."""
+    modes = _chosen_modes(4000, {True: 1e-3, False: 1.3e-3}, 4000, {}, rebuild_every=5)
+    doublings = (LAUNCH_PROBE_INTERVAL_MAX // LAUNCH_PROBE_INTERVAL).bit_length()
+    probes = doublings + 4000 // LAUNCH_PROBE_INTERVAL_MAX + 1
+    # a probe runs LAUNCH_PROBE_LENGTH typical substeps and the rebuilds among them
+    assert modes.count(False) <= probes * (LAUNCH_PROBE_LENGTH + LAUNCH_PROBE_SPARE)
+
+
+def test_launch_chooser_leaves_a_mode_that_becomes_slow_at_once():
+    """Parallel 1.0 ms against serial 1.2 ms: the serial probes lose and thin out, up to
+    LAUNCH_PROBE_INTERVAL_MAX apart. When the parallel substeps slow to 1.5 ms (another process
+    now holds a core), serial takes over within a few substeps, not at the next scheduled probe."""
+    modes = _chosen_modes(3000, {True: 1.0e-3, False: 1.2e-3}, 2000, {True: 1.5e-3, False: 1.2e-3})
+    assert modes[1000:2000].count(False) <= LAUNCH_PROBE_LENGTH * (1000 // LAUNCH_PROBE_INTERVAL_MAX + 1)
+    switched = 2000 + modes[2000:].index(False)
+    assert switched - 2000 <= LAUNCH_PROBE_LENGTH
+    assert modes[switched + LAUNCH_PROBE_LENGTH :].count(True) <= LAUNCH_PROBE_LENGTH * _probes_within(1000)
 
 
 def test_launch_chooser_probes_a_slow_mode_ever_more_rarely_and_returns_when_it_is_fast():
     """Synthetic timings of a busy machine: parallel launches stall (50 ms against 0.7 ms on one
-    thread), so each probe of the parallel mode costs as much as 70 serial substeps. The probe
-    interval doubles from LAUNCH_PROBE_INTERVAL to LAUNCH_PROBE_INTERVAL_MAX: over 20000
-    substeps that is 5 probes to reach the cap and one per LAUNCH_PROBE_INTERVAL_MAX after it.
-    When the load goes (parallel 0.4 ms), the next probe switches back."""
+    thread), so each probe of the parallel mode costs as much as 70 serial substeps. It ends after
+    its first substep (LAUNCH_STALLED), and the probe interval doubles from
+    LAUNCH_PROBE_INTERVAL to LAUNCH_PROBE_INTERVAL_MAX: over 20000 substeps that is 5 probes to
+    reach the cap and one per LAUNCH_PROBE_INTERVAL_MAX after it. When the load goes (parallel
+    0.4 ms), the next probe switches back."""
     modes = _chosen_modes(30000, {True: 50e-3, False: 0.7e-3}, 20000, {True: 0.4e-3, False: 0.7e-3})
     doublings = (LAUNCH_PROBE_INTERVAL_MAX // LAUNCH_PROBE_INTERVAL).bit_length() - 1
-    assert sum(modes[4:20000]) <= doublings + 20000 // LAUNCH_PROBE_INTERVAL_MAX + 1
+    # the first LAUNCH_PROBE_LENGTH + 1 substeps are parallel (the first is not timed)
+    assert sum(modes[LAUNCH_PROBE_LENGTH + 1 : 20000]) <= doublings + 20000 // LAUNCH_PROBE_INTERVAL_MAX + 1
     # parallel from the first probe after the load went, and no serial probe wins against it
     back = 20000 + modes[20000:].index(True)
     assert back - 20000 <= LAUNCH_PROBE_INTERVAL_MAX

@@ -2634,6 +2634,11 @@ class SelfCollision:
         return int(self.arrays.counts[_VT_COUNT]), int(self.arrays.counts[_EE_COUNT])
 
     @property
+    def rebuilds(self) -> int:
+        """Pair-list rebuilds since construction (the `stats` entry, without building the dict)."""
+        return int(self.arrays.counts[_REBUILDS])
+
+    @property
     def stats(self) -> dict[str, int]:
         """Counters since construction: list rebuilds, refreshes and the vertices they refreshed,
         contact corrections, failsafe events (substeps in which it stopped vertices short),

@@ -63,13 +63,15 @@ class Solver:
         self.parallel = parallel
         if not parallel:
             numba.set_num_threads(1)
+        rebuilds = self.self_collision.rebuilds
         started = time.perf_counter()
         try:
             self._substep(model, state_in, state_out, contacts, dt)
         finally:
             if not parallel:
                 numba.set_num_threads(self._threads)
-        self.launch.record(parallel, time.perf_counter() - started)
+        elapsed = time.perf_counter() - started
+        self.launch.record(parallel, elapsed, typical=self.self_collision.rebuilds == rebuilds)
         if self.self_collision.needs_retry():  # the pair buffers were grown: run the substep again
             self.step(model, state_in, state_out, contacts, dt)
 
