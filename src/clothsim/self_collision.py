@@ -140,7 +140,11 @@ from the middle of the substep in which the lists are built: they stay valid for
 (SKIN_GROWTH - 1) / 2 more substeps of the same motion. A shorter growth rebuilds more often, a
 longer one lists more pairs at every rebuild: measured on the lecture at 64 x 64 against 4
 (`compare_builds.py`, frames 2-60, two threads), 3 took 1.15x the time (287 rebuilds against
-210), 5 took 1.06x (205) and 6 took 1.07x (183)."""
+210), 5 took 1.06x (205) and 6 took 1.07x (183). Growing by 6 only at the rebuilds that more than
+REFRESH_MAX_VERTICES vertices out of their skins call for (the impact, where most of the cloth
+moves against its mean) took 1.05x (188): the larger lists cost more in the substeps that use them
+(at frame 12, 10 of the 73 thousand listed pairs are active, at 4.3 mm in a 4 mm cloth) than the
+rebuilds they save."""
 
 CCD_GAP_FACTOR = 0.1
 """Continuous detection reports a pair that comes closer than this times the thickness ..."""
@@ -183,7 +187,10 @@ pairs 18 against 7, 2404 pairs 22 against 14, 5595 pairs 30 against 27.5, 6276 p
 
 REFRESH_ROUNDS = 2
 """Refreshes in a row for one list update before it rebuilds instead (a refresh shifts the mean
-motion a little, which can take another vertex out of its skin)."""
+motion a little, which can take another vertex out of its skin). Most of the lecture's rebuilds
+at rest (frames 30-44) come after two rounds that left one to three vertices out, but they are
+few: 4 rounds made 203 rebuilds of 210 over the lecture at 64 x 64, in 1.056x the time (within
+the noise of `compare_builds.py`)."""
 
 CCD_BACKOFF = 0.8
 """A pair that would come too close stops at this fraction of the time up to which it is safe."""
@@ -195,7 +202,10 @@ _PARALLEL_EPS = 1e-12
 """Relative size of |a x b|^2 / (|a|^2 |b|^2) below which two edges count as parallel."""
 
 _CELL_FACTOR = 1.0
-"""Grid cell size in units of (mean edge length + twice the median vertex padding)."""
+"""Grid cell size in units of (mean edge length + twice the median vertex padding). On saved states
+of the lecture at 64 x 64 (frames 12 and 45) 0.7 gives the grid 1.8x the entries (93 against 52
+thousand) and 1.3 leaves 0.72 of them, and none of 0.7, 0.85 and 1.3 searched clearly faster than
+1.0 (the differences within the noise of one-off timings)."""
 
 _UNKNOWN = 2
 """`*_rest_close` value of a pair whose rest distance has not been needed yet."""
