@@ -831,7 +831,11 @@ def _bucket_pairs(g, order, p0, p1, vt0, vt1, ee0, ee1) -> tuple[int, int]:
     # scan over the partners of a triangle reads them with unit strides and keeps the partners
     # whose boxes overlap without a branch per partner. Measured against reading the boxes by
     # triangle, alternated in one process on saved states of the lecture and the pile at 64 x 64:
-    # the same lists, the search 0.92-0.99x the time on one thread and 0.93-0.98x on two.
+    # the same lists, the search 0.92-0.99x the time on one thread and 0.93-0.98x on two. This
+    # setup (gathering each entry's corners and box) is 1.0-1.6 ms of a serial search's 6.6-11.8
+    # (the lecture at rest and at its impact, the pile): writing corners and boxes into the entry
+    # rows when the grid is filled, so that it reads them in order, took the lecture at 64 x 64
+    # 1.075x the time (`compare_builds.py`, bitwise equal): the fill's scattered writes cost more.
     largest = 0
     for p in range(p0, p1):
         largest = max(largest, cell_start[order[p] + 1] - cell_start[order[p]])
