@@ -108,23 +108,19 @@ def _brute_force(a, qb):
 
 def test_separating_axis_rejects_only_pairs_at_least_the_reach_apart():
     """`_vt_apart` and `_ee_apart` (the broad phase's test along the axis through the items'
-    centres) on random pairs in a 2 cm box: every pair they call apart is at least the reach away
-    by the exact distance, and they do reject many (the test is not vacuous)."""
+    centres, taken from the positions) on random pairs in a 2 cm box: every pair they call apart
+    is at least the reach away by the exact distance, and they do reject many (the test is not
+    vacuous)."""
     rng = np.random.default_rng(7)
     rejected = [0, 0]
     for _ in range(3000):
         q = rng.uniform(-0.01, 0.01, size=(7, 3))
-        center = np.zeros((4, 3))
-        center[0] = q[0]  # the vertex (item 0), the triangle's centroid (item 1), the edges' midpoints
-        center[1] = q[1:4].mean(axis=0)
-        center[2] = 0.5 * (q[3] + q[4])
-        center[3] = 0.5 * (q[5] + q[6])
         reach = rng.uniform(0.0005, 0.01)
-        if _vt_apart(q, center, 0, 1, 1, 2, 3, reach):
+        if _vt_apart(q, 0, 1, 2, 3, reach):
             rejected[0] += 1
             d2, _, _, _ = point_triangle_closest(tuple(q[0]), tuple(q[1]), tuple(q[2]), tuple(q[3]))
             assert math.sqrt(d2) >= reach
-        if _ee_apart(q, center, 2, 3, 3, 4, 5, 6, reach):
+        if _ee_apart(q, 3, 4, 5, 6, reach):
             rejected[1] += 1
             d2, _, _ = segment_segment_closest(tuple(q[3]), tuple(q[4]), tuple(q[5]), tuple(q[6]))
             assert math.sqrt(d2) >= reach
@@ -155,9 +151,8 @@ def test_triangle_axis_rejects_only_triangles_at_least_the_reach_apart():
     rejected = 0
     for _ in range(6000):
         q = rng.uniform(-0.01, 0.01, size=(6, 3))
-        center = np.array([q[0:3].mean(axis=0), q[3:6].mean(axis=0)])
         pad = rng.uniform(0.0002, 0.005, size=2)
-        if _triangles_apart(q, center, pad, tris, 0, 0, 1):
+        if _triangles_apart(q, pad, tris, 0, 0, 1):
             rejected += 1
             assert _triangle_distance(q, (0, 1, 2), (3, 4, 5)) >= pad.sum()
     assert rejected > 300
@@ -168,15 +163,13 @@ def test_separating_axis_on_a_flat_sheet_and_at_coincident_centres():
     reach below 1 cm and not above; crossing edges, whose midpoints coincide, never are; a vertex
     1 cm above a triangle's centroid is apart exactly when the reach is below 1 cm."""
     q = np.array([[0.0, 0, 0], [0.02, 0, 0], [0.0, 0, 0.01], [0.02, 0, 0.01]])
-    center = np.array([[0.01, 0, 0], [0.01, 0, 0.01]])
-    assert _ee_apart(q, center, 0, 1, 0, 1, 2, 3, 0.009)
-    assert not _ee_apart(q, center, 0, 1, 0, 1, 2, 3, 0.011)
+    assert _ee_apart(q, 0, 1, 2, 3, 0.009)
+    assert not _ee_apart(q, 0, 1, 2, 3, 0.011)
     crossing = np.array([[-0.01, 0, 0], [0.01, 0, 0], [0.0, 0, -0.01], [0.0, 0, 0.01]])
-    assert not _ee_apart(crossing, np.zeros((2, 3)), 0, 1, 0, 1, 2, 3, 1e-6)
+    assert not _ee_apart(crossing, 0, 1, 2, 3, 1e-6)
     tri = np.array([[0.0, 0.01, 0.0], [-0.01, 0, -0.01], [0.01, 0, -0.01], [0.0, 0, 0.02]])
-    center = np.array([tri[0], tri[1:].mean(axis=0)])
-    assert _vt_apart(tri, center, 0, 1, 1, 2, 3, 0.0099)
-    assert not _vt_apart(tri, center, 0, 1, 1, 2, 3, 0.0101)
+    assert _vt_apart(tri, 0, 1, 2, 3, 0.0099)
+    assert not _vt_apart(tri, 0, 1, 2, 3, 0.0101)
 
 
 @pytest.mark.parametrize("largest_skin", [0.01, 0.08])

@@ -280,9 +280,6 @@ class SelfCollisionArrays(NamedTuple):
         active_lambda: accumulated normal correction of each active pair [m], (2 capacity,).
         item_lo, item_hi: padded boxes [m] of vertices, edges and triangles (in that order),
             shape (V + E + T, 3), float64; item_pad: their padding [m], (V + E + T,).
-        item_center: centres [m] of the items (a vertex, an edge's midpoint, a triangle's
-            centroid), (V + E + T, 3): the separating axes of `_vt_apart` and `_ee_apart` run
-            through them.
         cell_start: hashed grid, bucket h holds cell_entries[cell_start[h]:cell_start[h + 1]],
             shape (table + 1,), int64.
         cell_entries: rows (triangle, cell key, corner mask) of the buckets, shape (entry
@@ -342,7 +339,6 @@ class SelfCollisionArrays(NamedTuple):
     item_lo: np.ndarray
     item_hi: np.ndarray
     item_pad: np.ndarray
-    item_center: np.ndarray
     cell_start: np.ndarray
     cell_entries: np.ndarray
     cell_tally: np.ndarray
@@ -527,8 +523,8 @@ def _hash(ix, iy, iz, mask):
 
 
 @njit(cache=True)
-def _set_boxes(qb, skin, half, edges, tris, lo, hi, pad, center, items, first, end):
-    """Box and centre at qb of each item items[first:end] (vertex k < V, edge V + e, triangle
+def _set_boxes(qb, skin, half, edges, tris, lo, hi, pad, items, first, end):
+    """Box at qb of each item items[first:end] (vertex k < V, edge V + e, triangle
     V + E + t), the box padded by half plus the item's half-skin (the largest of its vertices'):
     with half = thickness / 2, two items' boxes overlap whenever the items are closer than
     thickness + their half-skins. A loop over the items with no call per item: a compiled helper
@@ -550,12 +546,6 @@ def _set_boxes(qb, skin, half, edges, tris, lo, hi, pad, center, items, first, e
             x0, x1, x2 = qb[i0, d], qb[i1, d], qb[i2, d]
             lo[k, d] = min(x0, x1, x2) - p
             hi[k, d] = max(x0, x1, x2) + p
-            if k < v_count:
-                center[k, d] = x0
-            elif k < t0:
-                center[k, d] = 0.5 * (x0 + x1)
-            else:
-                center[k, d] = (x0 + x1 + x2) / 3.0
 
 
 _BOX_CHUNKS = 16
@@ -569,10 +559,10 @@ def _item_boxes(sc, qb):
     items = np.arange(sc.item_lo.shape[0])
     n = items.shape[0]
     skin, edges, tris = sc.skin, sc.edge_indices, sc.tri_indices
-    lo, hi, pad, center = sc.item_lo, sc.item_hi, sc.item_pad, sc.item_center
+    lo, hi, pad = sc.item_lo, sc.item_hi, sc.item_pad
     for c in prange(_BOX_CHUNKS):
         first, end = c * n // _BOX_CHUNKS, (c + 1) * n // _BOX_CHUNKS
-        _set_boxes(qb, skin, half, edges, tris, lo, hi, pad, center, items, first, end)
+        _set_boxes(qb, skin, half, edges, tris, lo, hi, pad, items, first, end)
 
 
 _GRID_CHUNKS = 2
@@ -685,21 +675,42 @@ def _axis_apart(m, extent, reach) -> bool:
 
 
 @njit(cache=True, inline="always")
-def _vt_axis(qb, center, v, kt, a, b, c):
-    """The separating axis m of vertex v and triangle abc (item kt), from the triangle's centroid
-    to the vertex, and the extent of `_axis_apart` along it: the triangle reaches
+def _centroid(q, a, b, c):
+    """The centroid of triangle abc at q [m], as a 3-tuple."""
+    return (
+        (q[a, 0] + q[b, 0] + q[c, 0]) / 3.0,
+        (q[a, 1] + q[b, 1] + q[c, 1]) / 3.0,
+        (q[a, 2] + q[b, 2] + q[c, 2]) / 3.0,
+    )
+
+
+@njit(cache=True, inline="always")
+def _midpoint(q, a, b):
+    """The midpoint of edge ab at q [m], as a 3-tuple."""
+    return (0.5 * (q[a, 0] + q[b, 0]), 0.5 * (q[a, 1] + q[b, 1]), 0.5 * (q[a, 2] + q[b, 2]))
+
+
+# The separating axes run through the items' centres, computed from the build positions where
+# they are needed rather than kept per item: the search then gathers one array fewer per
+# candidate (the corners' rows it reads anyway), and the rebuild and the refresh set none.
+
+
+@njit(cache=True, inline="always")
+def _vt_axis(qb, v, a, b, c):
+    """The separating axis m of vertex v and triangle abc, from the triangle's centroid to the
+    vertex, and the extent of `_axis_apart` along it: the triangle reaches
     max_k (x_k - centroid) . m towards the vertex."""
-    g = _row(center, kt)
+    g = _centroid(qb, a, b, c)
     m = sub3(_row(qb, v), g)
     extent = max(dot3(sub3(_row(qb, a), g), m), dot3(sub3(_row(qb, b), g), m), dot3(sub3(_row(qb, c), g), m))
     return m, extent
 
 
 @njit(cache=True, inline="always")
-def _ee_axis(qb, center, ke, kf, a0, a1, b0, b1):
-    """The separating axis m of edges a0-a1 and b0-b1 (items ke and kf), through their midpoints,
-    and the extent of `_axis_apart` along it: each edge reaches half its projection on it."""
-    m = sub3(_row(center, ke), _row(center, kf))
+def _ee_axis(qb, a0, a1, b0, b1):
+    """The separating axis m of edges a0-a1 and b0-b1, through their midpoints, and the extent of
+    `_axis_apart` along it: each edge reaches half its projection on it."""
+    m = sub3(_midpoint(qb, a0, a1), _midpoint(qb, b0, b1))
     extent = 0.5 * (
         abs(dot3(sub3(_row(qb, a1), _row(qb, a0)), m)) + abs(dot3(sub3(_row(qb, b1), _row(qb, b0)), m))
     )
@@ -707,24 +718,24 @@ def _ee_axis(qb, center, ke, kf, a0, a1, b0, b1):
 
 
 @njit(cache=True, inline="always")
-def _vt_apart(qb, center, v, kt, a, b, c, reach) -> bool:
-    """`_axis_apart` for vertex v and triangle abc (item kt) along `_vt_axis`. In a flat sheet the
+def _vt_apart(qb, v, a, b, c, reach) -> bool:
+    """`_axis_apart` for vertex v and triangle abc along `_vt_axis`. In a flat sheet the
     vertices and triangles next to one another (the most common pairs that the boxes leave) are
     apart along it."""
-    m, extent = _vt_axis(qb, center, v, kt, a, b, c)
+    m, extent = _vt_axis(qb, v, a, b, c)
     return _axis_apart(m, extent, reach)
 
 
 @njit(cache=True, inline="always")
-def _ee_apart(qb, center, ke, kf, a0, a1, b0, b1, reach) -> bool:
-    """`_axis_apart` for edges a0-a1 and b0-b1 (items ke and kf) along `_ee_axis`. Parallel edges
+def _ee_apart(qb, a0, a1, b0, b1, reach) -> bool:
+    """`_axis_apart` for edges a0-a1 and b0-b1 along `_ee_axis`. Parallel edges
     side by side, the most common pairs that the boxes leave in a flat sheet, are apart along it."""
-    m, extent = _ee_axis(qb, center, ke, kf, a0, a1, b0, b1)
+    m, extent = _ee_axis(qb, a0, a1, b0, b1)
     return _axis_apart(m, extent, reach)
 
 
 @njit(cache=True, inline="always")
-def _triangles_apart(qb, center, pad, tris, t0, t1, t2) -> bool:
+def _triangles_apart(qb, pad, tris, t0, t1, t2) -> bool:
     """`_axis_apart` for triangles t1 and t2 (items t0 + t1 and t0 + t2) along the axis through
     their centroids, with the reach of their boxes' paddings added (thickness plus each one's
     largest half-skin): no pair of the items they own can then be within reach either, since an
@@ -733,7 +744,7 @@ def _triangles_apart(qb, center, pad, tris, t0, t1, t2) -> bool:
     at 64 x 64, frame 18: 26.6 of 27.8 thousand), before their items are tested one by one."""
     a1, b1, c1 = tris[t1, 0], tris[t1, 1], tris[t1, 2]
     a2, b2, c2 = tris[t2, 0], tris[t2, 1], tris[t2, 2]
-    g1, g2 = _row(center, t0 + t1), _row(center, t0 + t2)
+    g1, g2 = _centroid(qb, a1, b1, c1), _centroid(qb, a2, b2, c2)
     m = sub3(g2, g1)
     x1, y1, z1 = sub3(_row(qb, a1), g1), sub3(_row(qb, b1), g1), sub3(_row(qb, c1), g1)
     x2, y2, z2 = sub3(g2, _row(qb, a2)), sub3(g2, _row(qb, b2)), sub3(g2, _row(qb, c2))
@@ -742,22 +753,22 @@ def _triangles_apart(qb, center, pad, tris, t0, t1, t2) -> bool:
 
 
 @njit(cache=True, inline="always")
-def _vt_listed_distance(qb, center, skin, thickness, v, kt, a, b, c):
-    """The distance [m] at qb of vertex v from triangle abc (item kt) when it is within reach
+def _vt_listed_distance(qb, skin, thickness, v, a, b, c):
+    """The distance [m] at qb of vertex v from triangle abc when it is within reach
     (thickness plus the two sides' half-skins), else inf: `_vt_apart` first, then the exact
     distance. The test of a candidate pair that the search of a rebuild and of a refresh share."""
     reach = thickness + skin[v] + max(skin[a], skin[b], skin[c])
-    if _vt_apart(qb, center, v, kt, a, b, c, reach):
+    if _vt_apart(qb, v, a, b, c, reach):
         return math.inf
     d = _vt_distance(qb, v, a, b, c)
     return d if d < reach else math.inf
 
 
 @njit(cache=True, inline="always")
-def _ee_listed_distance(qb, center, skin, thickness, ke, kf, a0, a1, b0, b1):
-    """The same for edges a0-a1 (item ke) and b0-b1 (item kf)."""
+def _ee_listed_distance(qb, skin, thickness, a0, a1, b0, b1):
+    """The same for edges a0-a1 and b0-b1."""
     reach = thickness + max(skin[a0], skin[a1]) + max(skin[b0], skin[b1])
-    if _ee_apart(qb, center, ke, kf, a0, a1, b0, b1, reach):
+    if _ee_apart(qb, a0, a1, b0, b1, reach):
         return math.inf
     d = _ee_distance(qb, a0, a1, b0, b1)
     return d if d < reach else math.inf
@@ -778,7 +789,6 @@ def _grid_arrays(sc):
         sc.item_lo,
         sc.item_hi,
         sc.cell_start,
-        sc.item_center,
         sc.item_pad,
         sc.vt_pairs,
         sc.vt_distance,
@@ -820,8 +830,8 @@ def _bucket_pairs(g, order, p0, p1, vt0, vt1, ee0, ee1) -> tuple[int, int]:
     `_build_lists`) into rows vt0 <= k < vt1 of the vertex-triangle buffers and ee0 <= k < ee1 of
     the edge-edge ones. Returns how many pairs of each kind the buckets hold (pairs beyond a slice
     are counted, not written). g: the `_grid_arrays` tuple."""
-    qb, tris, edges, owned, thickness_, skin, ent, lo, hi, cell_start, center, pad = g[:12]
-    vt_pairs, vt_distance, vt_rest_close, ee_pairs, ee_distance, ee_rest_close = g[12:]
+    qb, tris, edges, owned, thickness_, skin, ent, lo, hi, cell_start, pad = g[:11]
+    vt_pairs, vt_distance, vt_rest_close, ee_pairs, ee_distance, ee_rest_close = g[11:]
     thickness = thickness_[0]
     v_count = qb.shape[0]
     t0 = v_count + edges.shape[0]
@@ -926,7 +936,7 @@ def _bucket_pairs(g, order, p0, p1, vt0, vt1, ee0, ee1) -> tuple[int, int]:
                     n_ec = 0
                     for f2 in range(found):
                         t2 = tri[partner[f2]]
-                        if _triangles_apart(qb, center, pad, tris, t0, t1, t2):
+                        if _triangles_apart(qb, pad, tris, t0, t1, t2):
                             continue
                         # The vertices each triangle owns against the other triangle (which
                         # holds none of them, nor an end of an edge of the first).
@@ -961,7 +971,7 @@ def _bucket_pairs(g, order, p0, p1, vt0, vt1, ee0, ee1) -> tuple[int, int]:
                     for r in range(n_vc):
                         v, tb = vt_cand[0, r], vt_cand[1, r]
                         a, b, c = tris[tb, 0], tris[tb, 1], tris[tb, 2]
-                        d = _vt_listed_distance(qb, center, skin, thickness, v, t0 + tb, a, b, c)
+                        d = _vt_listed_distance(qb, skin, thickness, v, a, b, c)
                         if d == math.inf:
                             continue
                         if n_vt < vt1:
@@ -973,9 +983,7 @@ def _bucket_pairs(g, order, p0, p1, vt0, vt1, ee0, ee1) -> tuple[int, int]:
                     for r in range(n_ec):
                         e, f = ee_cand[0, r], ee_cand[1, r]
                         a0, a1, b0, b1 = edges[e, 0], edges[e, 1], edges[f, 0], edges[f, 1]
-                        d = _ee_listed_distance(
-                            qb, center, skin, thickness, v_count + e, v_count + f, a0, a1, b0, b1
-                        )
+                        d = _ee_listed_distance(qb, skin, thickness, a0, a1, b0, b1)
                         if d == math.inf:
                             continue
                         if n_ee < ee1:
@@ -1086,7 +1094,7 @@ def _axis_gap(m, extent):
 
 
 @njit(cache=True)
-def _neighbour_vt(qb, center, pad, t0, tris, skin, thickness, shift, pairs, bound, listed, k0, k1) -> int:
+def _neighbour_vt(qb, pad, t0, tris, skin, thickness, shift, pairs, bound, listed, k0, k1) -> int:
     """Rows k0 <= k < k1 of the neighbour vertex-triangle pairs at the build positions qb (item
     centres and paddings set there): each pair's lower bound on its distance moves from the last
     rebuild's positions to qb (less its items' shifts, `_neighbour_shifts`). A pair whose bound is
@@ -1105,7 +1113,7 @@ def _neighbour_vt(qb, center, pad, t0, tris, skin, thickness, shift, pairs, boun
         if not low > far:
             t = pairs[k, 1]
             a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
-            m, extent = _vt_axis(qb, center, v, kt, a, b, c)
+            m, extent = _vt_axis(qb, v, a, b, c)
             low = _axis_gap(m, extent)
             if not low > far:
                 low = _vt_distance(qb, v, a, b, c)
@@ -1116,9 +1124,7 @@ def _neighbour_vt(qb, center, pad, t0, tris, skin, thickness, shift, pairs, boun
 
 
 @njit(cache=True)
-def _neighbour_ee(
-    qb, center, pad, v_count, edges, skin, thickness, shift, pairs, bound, listed, k0, k1
-) -> int:
+def _neighbour_ee(qb, pad, v_count, edges, skin, thickness, shift, pairs, bound, listed, k0, k1) -> int:
     """The same for rows k0 <= k < k1 of the neighbour edge-edge pairs (bound and listed: their
     rows in the arrays shared with the vertex-triangle pairs, which come first), with the axis of
     `_ee_apart`."""
@@ -1131,7 +1137,7 @@ def _neighbour_ee(
         if not low > far:
             e, f = pairs[k, 0], pairs[k, 1]
             a0, a1, b0, b1 = edges[e, 0], edges[e, 1], edges[f, 0], edges[f, 1]
-            m, extent = _ee_axis(qb, center, ke, kf, a0, a1, b0, b1)
+            m, extent = _ee_axis(qb, a0, a1, b0, b1)
             low = _axis_gap(m, extent)
             if not low > far:
                 low = _ee_distance(qb, a0, a1, b0, b1)
@@ -1213,7 +1219,7 @@ def _build_lists(sc):
     # build_q, and those within reach are flagged, to follow the grid's pairs in the lists.
     _neighbour_shifts(sc)
     tris, skin, shift, thickness = sc.tri_indices, sc.skin, sc.neighbour_shift, sc.thickness[0]
-    center, pad = sc.item_center, sc.item_pad
+    pad = sc.item_pad
     nb_vt, nb_ee = sc.neighbour_vt, sc.neighbour_ee
     n_nb_vt, n_nb_ee = nb_vt.shape[0], nb_ee.shape[0]
     bound_vt, bound_ee = sc.neighbour_bound[:n_nb_vt], sc.neighbour_bound[n_nb_vt:]
@@ -1227,11 +1233,11 @@ def _build_lists(sc):
         )
         k0, k1 = (c * n_nb_vt) // _BUILD_CHUNKS, ((c + 1) * n_nb_vt) // _BUILD_CHUNKS
         near_vt[c] = _neighbour_vt(
-            qb, center, pad, t0, tris, skin, thickness, shift, nb_vt, bound_vt, listed_vt, k0, k1
+            qb, pad, t0, tris, skin, thickness, shift, nb_vt, bound_vt, listed_vt, k0, k1
         )
         k0, k1 = (c * n_nb_ee) // _BUILD_CHUNKS, ((c + 1) * n_nb_ee) // _BUILD_CHUNKS
         near_ee[c] = _neighbour_ee(
-            qb, center, pad, v_count, edges, skin, thickness, shift, nb_ee, bound_ee, listed_ee, k0, k1
+            qb, pad, v_count, edges, skin, thickness, shift, nb_ee, bound_ee, listed_ee, k0, k1
         )
     sc.neighbour_q[:] = qb  # where the bounds now hold
     # Pack the slices in chunk order; a chunk whose slice was too small gives the buffer size
@@ -1454,7 +1460,6 @@ def _refresh_lists(q_prev, q, sc) -> bool:
             sc.item_lo,
             sc.item_hi,
             sc.item_pad,
-            sc.item_center,
             items,
             np.int64(0),
             n,
@@ -1510,7 +1515,7 @@ def _search_refreshed(sc, n_v, n) -> bool:
     against the edges that the triangles own, each triangle against the vertices they own. A pair
     of two refreshed items is listed from its vertex, or from its lower edge. Returns False when a
     pair buffer is full."""
-    qb, skin, flags, center = sc.build_q, sc.skin, sc.item_flags, sc.item_center
+    qb, skin, flags = sc.build_q, sc.skin, sc.item_flags
     lo, hi, items = sc.item_lo, sc.item_hi, sc.refresh_items
     tris, edges, owned, counts = sc.tri_indices, sc.edge_indices, sc.owned, sc.counts
     vt_pairs, vt_distance, vt_rest_close = sc.vt_pairs, sc.vt_distance, sc.vt_rest_close
@@ -1618,7 +1623,7 @@ def _search_refreshed(sc, n_v, n) -> bool:
                     a, b, c = tris[u, 0], tris[u, 1], tris[u, 2]
                     if k == a or k == b or k == c:
                         continue
-                    d = _vt_listed_distance(qb, center, skin, thickness, k, t0 + u, a, b, c)
+                    d = _vt_listed_distance(qb, skin, thickness, k, a, b, c)
                     if d == math.inf:
                         continue
                     full = not _put_pair(vt_pairs, vt_distance, vt_rest_close, n_vt, k, u, d)
@@ -1636,7 +1641,7 @@ def _search_refreshed(sc, n_v, n) -> bool:
                     b0, b1 = edges[f, 0], edges[f, 1]
                     if b0 == a0 or b0 == a1 or b1 == a0 or b1 == a1:
                         continue
-                    d = _ee_listed_distance(qb, center, skin, thickness, k, v_count + f, a0, a1, b0, b1)
+                    d = _ee_listed_distance(qb, skin, thickness, a0, a1, b0, b1)
                     if d == math.inf:
                         continue
                     full = not _put_pair(ee_pairs, ee_distance, ee_rest_close, n_ee, min(e, f), max(e, f), d)
@@ -1651,7 +1656,7 @@ def _search_refreshed(sc, n_v, n) -> bool:
                     w = near_vertices[hit[h]]
                     if flags[w] & _REFRESHED or w == a or w == b or w == c:
                         continue
-                    d = _vt_listed_distance(qb, center, skin, thickness, w, k, a, b, c)
+                    d = _vt_listed_distance(qb, skin, thickness, w, a, b, c)
                     if d == math.inf:
                         continue
                     full = not _put_pair(vt_pairs, vt_distance, vt_rest_close, n_vt, w, t, d)
@@ -2584,7 +2589,6 @@ class SelfCollision:
             item_lo=np.zeros((items, 3)),
             item_hi=np.zeros((items, 3)),
             item_pad=np.zeros(items),
-            item_center=np.zeros((items, 3)),
             cell_start=np.zeros(_table_size(4 * len(tris)) + 1, np.int64),
             cell_entries=np.zeros((max(64, 8 * len(tris)), 3), np.int64),
             cell_tally=np.zeros((_GRID_CHUNKS, _table_size(4 * len(tris))), np.int64),
