@@ -27,6 +27,9 @@ from clothsim.self_collision import (
     SKIN_COARSE_FACTOR,
     SKIN_FINE_FACTOR,
     SKIN_GAP_FRACTION,
+    SKIN_GROWTH,
+    SKIN_LEAD,
+    SKIN_LEAD_REACH,
     SKIN_MIN_FACTOR,
     SelfCollision,
     _activate,
@@ -424,6 +427,38 @@ def test_fast_vertex_does_not_pass_through_a_triangle(proximity):
     q = _stage(sc, model, q_prev, target, proximity=proximity)
     assert q[3:, 1].min() >= CCD_GAP_FACTOR * THICKNESS * 0.999
     assert len(intersecting_pairs(q, model.tri_indices)[0]) == 0
+
+
+def test_rebuild_leads_build_positions_along_each_vertex_step():
+    """A sheet whose half at x > 0.5 steps 4 mm down per substep while the other half stays: every
+    vertex moves 2 mm per substep against the mean, its half-skin is SKIN_GROWTH half steps (4 mm)
+    and its build position one step ahead of the middle of the first path (as far as
+    SKIN_LEAD_REACH lets it lead). Its
+    deviation from it is then 3 mm over the first substep, 1 mm over the second, 3 mm over the
+    third and 5 mm (out of the skin) over the fourth: the lists, which hold exactly the pairs a
+    search at the build positions finds, last three substeps of steady motion where lists built
+    at the middle of the path last two."""
+    sheet = grid_cloth((0.2, 0.2), (10, 10), (0.5, 0.0, 0.0))
+    model = _model(sheet.rest_q, sheet.tri_indices)
+    sc = SelfCollision(model)
+    a = sc.arrays
+    rest = model.particle_rest_q
+    step = np.where(rest[:, :1] > 0.5, [[0.0, -0.004, 0.0]], 0.0)
+    assert np.sum(step[:, 1] < 0) == len(rest) // 2
+    half = 0.001  # half of each vertex's 2 mm step against the mean
+    assert SKIN_LEAD >= 1.0 and SKIN_GROWTH * half > a.skin_min[0]
+    assert _ensure_lists(rest, rest + step, a)  # the first lists, built on the first path
+    assert sc.stats["rebuilds"] == 1
+    np.testing.assert_allclose(a.skin, SKIN_GROWTH * half, rtol=1e-12)
+    lead = min(SKIN_LEAD, SKIN_LEAD_REACH * SKIN_GROWTH / 2.0 - 0.5)
+    assert lead == pytest.approx(1.0)
+    listed_vt = {tuple(p) for p in a.vt_pairs[: a.counts[0]].tolist()}
+    listed_ee = {tuple(p) for p in a.ee_pairs[: a.counts[1]].tolist()}
+    assert (listed_vt, listed_ee) == _searched_anew(a)
+    for k, deviation in enumerate([0.003, 0.001, 0.003, 0.005]):
+        within = _within_skins(rest + k * step, rest + (k + 1) * step, a)
+        np.testing.assert_allclose(a.deviation, deviation, rtol=1e-9)
+        assert within == (k < 3)
 
 
 def test_lists_are_updated_for_vertices_the_failsafe_stops_out_of_their_skins():

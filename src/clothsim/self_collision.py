@@ -57,7 +57,9 @@ substeps while no vertex has moved more than its half-skin relative to the cloth
 since they were built (a pair's distance is invariant under a common translation and changes by at
 most the two sides' relative displacements, so every pair that can come within `thickness` is
 listed); the half-skin of a vertex grows with its motion, so fast motion rebuilds the lists with a
-longer reach instead of being capped. When only a few vertices have left their skins, the lists are
+longer reach instead of being capped, and its build position leads the middle of the substep's
+path along its step (`SKIN_LEAD`), so that a vertex keeping its motion passes through its skin
+rather than starting from its middle. When only a few vertices have left their skins, the lists are
 refreshed instead (`_refresh_lists`): those vertices get new build positions and half-skins, and
 their pairs are dropped and searched anew in the last rebuild's grid; the other pairs keep theirs,
 so the lists again hold every pair within reach. On the lecture's scene at 64 x 64 this replaced
@@ -104,6 +106,8 @@ __all__ = [
     "SKIN_GAP_FRACTION",
     "skin_floor",
     "SKIN_GROWTH",
+    "SKIN_LEAD",
+    "SKIN_LEAD_REACH",
     "CCD_GAP_FACTOR",
     "CCD_SEPARATION",
     "CCD_MAX_ITERATIONS",
@@ -145,6 +149,19 @@ REFRESH_MAX_VERTICES vertices out of their skins call for (the impact, where mos
 moves against its mean) took 1.05x (188): the larger lists cost more in the substeps that use them
 (at frame 12, 10 of the 73 thousand listed pairs are active, at 4.3 mm in a 4 mm cloth) than the
 rebuilds they save."""
+
+SKIN_LEAD = 4.0
+"""A rebuild, and a refresh, put each vertex's build position up to this many of its steps of the
+substep (relative to the cloth's mean step) ahead of the middle of the substep's path ..."""
+
+SKIN_LEAD_REACH = 0.75
+"""... but no farther than keeps the path's start within this fraction of the vertex's half-skin.
+A vertex that keeps its motion then passes through the middle of its skin instead of starting
+there: one whose half-skin is SKIN_GROWTH 4 half steps leads by one step and keeps within its
+skin for three substeps instead of two (its deviation is 1.5 steps at the start of the substep,
+0.5 at the end, and the half-skin 2 steps), one whose motion is slow against the smallest skin
+leads by SKIN_LEAD steps. Any build positions will do for the lists (a pair's distance changes by
+at most its vertices' motions relative to them); these only make them last longer."""
 
 CCD_GAP_FACTOR = 0.1
 """Continuous detection reports a pair that comes closer than this times the thickness ..."""
@@ -1390,16 +1407,32 @@ def _half_step_deviation(q_prev, q, i, step):
     return math.sqrt(s)
 
 
+@njit(cache=True, inline="always")
+def _set_build(q_prev, q, qb, skin, i, step, offset, smallest):
+    """Vertex i's build position and half-skin, as a rebuild and a refresh set them for the path
+    q_prev -> q (step: the mean step (3,) [m]): the half-skin grows with the vertex's half step
+    relative to the mean (SKIN_GROWTH, at least smallest), and the build position is the middle of
+    the path less offset (3,) [m], led ahead along that relative step (SKIN_LEAD)."""
+    half = _half_step_deviation(q_prev, q, i, step)
+    s = max(smallest, SKIN_GROWTH * half)
+    skin[i] = s
+    lead = 0.0
+    if half > 0.0:  # the path's start then deviates (0.5 + lead) 2 half <= SKIN_LEAD_REACH s
+        lead = min(SKIN_LEAD, max(0.0, SKIN_LEAD_REACH * s / (2.0 * half) - 0.5))
+    for d in range(3):
+        qb[i, d] = 0.5 * (q_prev[i, d] + q[i, d]) - offset[d] + lead * (q[i, d] - q_prev[i, d] - step[d])
+
+
 @njit(cache=True)
 def _refresh_lists(q_prev, q, sc) -> bool:
     """Update the pair lists for the vertices that have left their skins (sc.deviation filled):
-    each gets a new build position (at the middle of the substep's path, less the mean motion
-    since the build, like every vertex at a rebuild) and half-skin, every listed pair it belongs
-    to is dropped, and its pairs are searched anew around the boxes of the vertex and of the edges
-    and triangles that hold it. The other pairs keep their build positions and half-skins, so the
-    lists again hold every pair within reach (thickness plus the two sides' half-skins) at the
-    build positions. The grid is the last rebuild's: the triangles whose boxes have changed since
-    are kept apart in `moved_tris` and tested one by one.
+    each gets a new build position (led ahead of the middle of the substep's path, less the mean
+    motion since the build) and half-skin like every vertex at a rebuild (`_set_build`), every
+    listed pair it belongs to is dropped, and its pairs are searched anew around the boxes of the
+    vertex and of the edges and triangles that hold it. The other pairs keep their build positions
+    and half-skins, so the lists again hold every pair within reach (thickness plus the two sides'
+    half-skins) at the build positions. The grid is the last rebuild's: the triangles whose boxes
+    have changed since are kept apart in `moved_tris` and tested one by one.
 
     Returns False, leaving the lists to be rebuilt, when more than REFRESH_MAX_VERTICES vertices
     are out, when moved_tris would overflow or when a pair buffer is full."""
@@ -1447,10 +1480,7 @@ def _refresh_lists(q_prev, q, sc) -> bool:
         step = _mean_difference(q, q_prev)
         smallest = sc.skin_min[0]
         for r in range(n_v):
-            i = items[r]
-            for d in range(3):
-                qb[i, d] = 0.5 * (q_prev[i, d] + q[i, d]) - mid[d]
-            skin[i] = max(smallest, SKIN_GROWTH * _half_step_deviation(q_prev, q, i, step))
+            _set_build(q_prev, q, qb, skin, items[r], step, mid, smallest)
         _set_boxes(
             qb,
             skin,
@@ -1692,7 +1722,7 @@ def _update_lists(q_prev, q, sc) -> bool:
     or when sc.state asks for a rebuild: refresh them for the vertices out of their skins
     (`_refresh_lists`) or, when there are many, rebuild them. Returns False when a buffer
     overflowed (the substep must be repeated)."""
-    qb, dev, skin = sc.build_q, sc.deviation, sc.skin
+    qb, skin = sc.build_q, sc.skin
     v_count = q.shape[0]
     if sc.state[_FORCE_REBUILD] == 0.0:
         for _ in range(REFRESH_ROUNDS):
@@ -1700,20 +1730,20 @@ def _update_lists(q_prev, q, sc) -> bool:
                 break
             if _within_skins(q_prev, q, sc):
                 return True
-    # Rebuild about the middle of the substep's path; each vertex's half-skin grows with its own
-    # motion in this substep (relative to the mean), so the lists last a few substeps.
+    # Rebuild about the middle of the substep's path, led ahead along the vertex's step (SKIN_LEAD);
+    # each vertex's half-skin grows with its own motion in this substep (relative to the mean), so
+    # the lists last a few substeps.
     m = _mean_difference(q, q_prev)
     smallest = sc.skin_min[0]
+    at_mean = np.zeros(3)
     for i in range(v_count):
-        for d in range(3):
-            qb[i, d] = 0.5 * (q_prev[i, d] + q[i, d])
-        dev[i] = _half_step_deviation(q_prev, q, i, m)
-        skin[i] = max(smallest, SKIN_GROWTH * dev[i])
+        _set_build(q_prev, q, qb, skin, i, m, at_mean, smallest)
     sc.state[_FORCE_REBUILD] = 0.0
     _build_lists(sc)
     if sc.counts[_OVERFLOW]:
         sc.state[_FORCE_REBUILD] = 1.0
         return False
+    _within_skins(q_prev, q, sc)  # each vertex's deviation from its new build position
     return True
 
 
