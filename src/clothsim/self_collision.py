@@ -140,15 +140,17 @@ distance between the nearest primitives that share no vertex."""
 
 SKIN_GROWTH = 4.0
 """A vertex's half-skin, in multiples of its displacement (relative to the cloth's mean motion)
-from the middle of the substep in which the lists are built: they stay valid for about
-(SKIN_GROWTH - 1) / 2 more substeps of the same motion. A shorter growth rebuilds more often, a
-longer one lists more pairs at every rebuild: measured on the lecture at 64 x 64 against 4
-(`compare_builds.py`, frames 2-60, two threads), 3 took 1.15x the time (287 rebuilds against
-210), 5 took 1.06x (205) and 6 took 1.07x (183). Growing by 6 only at the rebuilds that more than
-REFRESH_MAX_VERTICES vertices out of their skins call for (the impact, where most of the cloth
-moves against its mean) took 1.05x (188): the larger lists cost more in the substeps that use them
-(at frame 12, 10 of the 73 thousand listed pairs are active, at 4.3 mm in a 4 mm cloth) than the
-rebuilds they save."""
+from the middle of the substep in which the lists are built: with the build position led ahead
+(SKIN_LEAD), they stay valid for about (1 + SKIN_LEAD_REACH) SKIN_GROWTH / 2 - 1 more substeps of
+the same motion (2.5; without the lead, (SKIN_GROWTH - 1) / 2). A shorter growth rebuilds more
+often, a longer one lists more pairs at every rebuild: measured on the lecture at 64 x 64 against 4
+(`compare_builds.py`, frames 2-60, two threads), before the lead: 3 took 1.15x the time (287
+rebuilds against 210), 5 took 1.06x (205) and 6 took 1.07x (183); growing by 6 only at the
+rebuilds that more than REFRESH_MAX_VERTICES vertices out of their skins call for (the impact,
+where most of the cloth moves against its mean) took 1.05x (188). With the lead, 5 took 1.036x
+(121 rebuilds against 129; the pile 1.00x, 224 both). The larger lists cost more in the substeps
+that use them (at frame 12, 10 of the 73 thousand listed pairs are active, at 4.3 mm in a 4 mm
+cloth) than the rebuilds they save."""
 
 SKIN_LEAD = 4.0
 """A rebuild, and a refresh, put each vertex's build position up to this many of its steps of the
@@ -161,7 +163,13 @@ there: one whose half-skin is SKIN_GROWTH 4 half steps leads by one step and kee
 skin for three substeps instead of two (its deviation is 1.5 steps at the start of the substep,
 0.5 at the end, and the half-skin 2 steps), one whose motion is slow against the smallest skin
 leads by SKIN_LEAD steps. Any build positions will do for the lists (a pair's distance changes by
-at most its vertices' motions relative to them); these only make them last longer."""
+at most its vertices' motions relative to them); these only make them last longer. Measured
+(`compare_builds.py`, two threads) against building at the middle of the path: the lecture at
+64 x 64, frames 2-60, 0.885-0.888 of the time (129 rebuilds against 210; a lead of one step for
+every vertex: 0.93-0.96, 157; SKIN_LEAD 2 and 8: 0.95, 140 and 130); the pile's first 30 frames
+0.862 (224 against 356). A longer reach leaves the vertex less room when its motion changes, and a
+shorter one leads it less: against 0.75, 0.9 took 1.016x the time on the lecture (141 rebuilds)
+and 1.077x on the pile (260), 0.6 took 1.08x and 1.10x."""
 
 CCD_GAP_FACTOR = 0.1
 """Continuous detection reports a pair that comes closer than this times the thickness ..."""
