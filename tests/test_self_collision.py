@@ -24,6 +24,7 @@ from clothsim.self_collision import (
     ACTIVATE_PARALLEL_MIN,
     CCD_GAP_FACTOR,
     FAILSAFE_PARALLEL_MIN,
+    REFRESH_MAX_VERTICES,
     SKIN_COARSE_FACTOR,
     SKIN_FINE_FACTOR,
     SKIN_GAP_FRACTION,
@@ -683,6 +684,38 @@ def test_lists_hold_every_touching_pair_at_every_substep(tmp_path):
     assert touching > 1000  # layers did touch
     assert sc.stats["rebuilds"] < 0.5 * sim.frame_count * sim.substeps
     assert sc.stats["refreshes"] > sc.stats["rebuilds"]
+
+
+def test_refresh_lists_what_a_search_anew_finds():
+    """Two sheets 5 mm apart, the upper one's pairs with the lower one listed; then a patch of 24
+    vertices of the upper sheet steps 3 mm along x, out of its skins. One refresh updates the
+    lists for the patch (their old pairs dropped, the edges and triangles around them searched
+    anew), and they then hold exactly the pairs, each once, that a rebuild's search finds at the
+    same build positions and half-skins."""
+    lower = grid_cloth((0.2, 0.2), (20, 20), (0.0, 0.0, 0.0))
+    upper = grid_cloth((0.2, 0.2), (20, 20), (0.0, 0.005, 0.0))
+    n = len(lower.rest_q)
+    vertices = np.concatenate([lower.rest_q, upper.rest_q])
+    model = _model(vertices, np.concatenate([lower.tri_indices, upper.tri_indices + n]))
+    sc = SelfCollision(model)
+    rest = model.particle_rest_q
+    while not _ensure_lists(rest, rest, sc.arrays):  # the first lists, in buffers grown to fit
+        assert sc.needs_retry()
+    a = sc.arrays
+    assert a.counts[0] > 0 and a.counts[1] > 0  # the layers' pairs
+    rebuilds = sc.stats["rebuilds"]
+    patch = n + np.nonzero((np.abs(upper.rest_q[:, 0]) < 0.025) & (np.abs(upper.rest_q[:, 2]) < 0.035))[0]
+    assert len(patch) == 24 and len(patch) <= REFRESH_MAX_VERTICES
+    target = rest.copy()
+    target[patch, 0] += 0.003
+    assert _ensure_lists(rest, target, a)
+    assert sc.stats["rebuilds"] == rebuilds and sc.stats["refreshes"] == 1
+    assert sc.stats["refreshed_vertices"] == len(patch)
+    listed_vt = [tuple(p) for p in a.vt_pairs[: a.counts[0]].tolist()]
+    listed_ee = [tuple(p) for p in a.ee_pairs[: a.counts[1]].tolist()]
+    assert len(set(listed_vt)) == len(listed_vt) and len(set(listed_ee)) == len(listed_ee)
+    assert sum(v in set(patch.tolist()) for v, _ in listed_vt) > len(patch)  # the patch over the lower sheet
+    assert (set(listed_vt), set(listed_ee)) == _searched_anew(a)
 
 
 def test_pile_without_self_collision_passes_through_itself(tmp_path):
