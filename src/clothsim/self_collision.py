@@ -150,7 +150,22 @@ rebuilds that more than REFRESH_MAX_VERTICES vertices out of their skins call fo
 where most of the cloth moves against its mean) took 1.05x (188). With the lead, 5 took 1.036x
 (121 rebuilds against 129; the pile 1.00x, 224 both). The larger lists cost more in the substeps
 that use them (at frame 12, 10 of the 73 thousand listed pairs are active, at 4.3 mm in a 4 mm
-cloth) than the rebuilds they save."""
+cloth) than the rebuilds they save.
+
+A growth adapted at every rebuild (counts only: a rebuild's work, its grid entries and neighbour
+pairs at two listed pairs each, over the substeps the old lists lasted, against the listed pairs;
+times or over 1.5 where one was more than twice the other, between 4 and 16) took the lecture at
+128 x 128 1.076x the time over frames 2-40 (214 rebuilds against 373) and 0.90 over frames 27-40
+(`compare_builds.py`): the lists of the free fall are empty, so the impact's first rebuilds raised
+the growth to 13.5 and listed 0.96 million pairs; at rest it stayed there, listing every rest
+neighbour of the moving vertices (0.3 million pairs against 11 thousand).
+
+Deviations from a smooth displacement field instead of the mean motion (a quadratic B-spline on a
+10 cm grid, fitted to the vertices' displacements; each deviation raised by the field's Lipschitz
+and Hessian bounds, which keeps the lists valid) were half as large on the lecture's impact at
+64 x 64, but so were the skins grown from the steps against the field: emulated on the positions
+of frames 8-24, the lists were rebuilt 146-151 times against 73-98 from the mean (growth 4-8);
+with trilinear interpolation and its Lipschitz bound alone, 233 against 98 (140 on a 20 cm grid)."""
 
 SKIN_LEAD = 4.0
 """A rebuild, and a refresh, put each vertex's build position up to this many of its steps of the
@@ -190,7 +205,13 @@ before every free vertex goes back to its start position."""
 
 REFRESH_MAX_VERTICES = 64
 """When at most this many vertices have left their skins, only their pairs are searched anew
-(`_refresh_lists`); more rebuild the lists."""
+(`_refresh_lists`); more rebuild the lists. On the lecture at 64 x 64 at rest (frames 31-50) 77 %
+of the substeps refresh, 15 vertices at the median, in about 70 + 85 per round + 12 us per vertex
+(serial: finding the vertices out, dropping their pairs and the deviations after each round; then
+the near triangles, about 5.5 us a vertex, gathering their items, 2.7, and testing them, 5.5).
+Searching the vertices of a refresh of 8 or more in four parallel chunks, packed in order (the
+same lists bit for bit), took the rest 0.967-0.986 of the time, the impact (frames 8-20) 0.996
+and the pile 1.005 (`compare_builds.py`, two threads): too little of a refresh is shared."""
 
 REFRESH_MOVED_FRACTION = 0.25
 """The lists are rebuilt, not refreshed, when a refresh would leave more than this fraction of the
