@@ -9,9 +9,13 @@ lists valid, activating the pairs, the Gauss-Seidel response), collider response
 self-collision failsafe (its lists, then continuous detection). A second simulation of the same
 scene runs the compiled substeps over the same frames: its time per substep is printed for
 comparison, and its positions must be bitwise equal to the driven ones (the check that the driver
-runs what the kernel runs). Each driven call of a self-collision stage pays the dispatcher's
-typing of the arrays' named tuple (about 10 us), which the compiled substep does not; the
-failsafe's time includes one more check of the skins (`_within_skins`, about 30 us at 64 x 64).
+runs what the kernel runs); the driven substeps follow the launch mode (parallel loops or the
+calling thread) that the compiled ones chose. Each driven call pays the dispatcher's typing of
+its arguments, 10-20 us for the self-collision and collider stages, whose named tuples have
+dozens of fields, and the failsafe's time includes one more check of the skins (`_within_skins`,
+about 30 us at 64 x 64): the driven substep of the lecture at 64 x 64 took 1.3x the compiled one,
+of the pile at 32 x 32 (1024 particles) 1.7-2.8x, so the small stages, and small cloths, read
+high.
 
     python benchmarks/profile_substep.py                                # the lecture, frames 31-50
     python benchmarks/profile_substep.py --start 7 --frames 13          # its impact
@@ -25,6 +29,7 @@ import inspect
 import sys
 import time
 
+import numba
 import numpy as np
 from compare_builds import scene_for
 
@@ -67,14 +72,31 @@ def captured_arguments(sim, dt):
     return captured
 
 
-def driven_substep(sim, timer) -> tuple[bool, bool]:
-    """One substep of sim, stage by stage (see the module docstring). Returns whether it rebuilt
-    and whether it refreshed the pair lists."""
+def driven_substep(sim, timer, parallel: bool) -> tuple[bool, bool]:
+    """One substep of sim, stage by stage (see the module docstring), its parallel loops launched
+    (parallel) or on the calling thread, as the solver's launch choice would run them. Returns
+    whether it rebuilt and whether it refreshed the pair lists."""
     dt = sim.frame_dt / sim.substeps
     sim.colliders.update(sim.time, sim.time + dt)
     sim.pin_paths.apply(sim.state, sim.time, sim.time + dt)
-    self_collision = sim.solver.self_collision
+    solver, self_collision = sim.solver, sim.solver.self_collision
     rebuilds, refreshes = self_collision.rebuilds, self_collision.stats["refreshes"]
+    solver.parallel = parallel
+    threads = numba.get_num_threads()
+    if not parallel:
+        numba.set_num_threads(1)
+    try:
+        _stages(sim, dt, timer)
+    finally:
+        numba.set_num_threads(threads)
+    sim.state, sim._next = sim._next, sim.state
+    sim.time += dt
+    return self_collision.rebuilds != rebuilds, self_collision.stats["refreshes"] != refreshes
+
+
+def _stages(sim, dt, timer) -> None:
+    """The stages of one substep, repeated when the self-collision buffers grew."""
+    self_collision = sim.solver.self_collision
     while True:
         a = captured_arguments(sim, dt)
         q, qd, q_out, qd_out, sc = a["q"], a["qd"], a["q_out"], a["qd_out"], a["self_collision"]
@@ -147,9 +169,6 @@ def driven_substep(sim, timer) -> tuple[bool, bool]:
             timer("velocities", common.velocities_from_positions, q, q_out, inv_mass, step, qd_out)
             break
         assert self_collision.needs_retry()  # the buffers grew: repeat the substep
-    sim.state, sim._next = sim._next, sim.state
-    sim.time += dt
-    return self_collision.rebuilds != rebuilds, self_collision.stats["refreshes"] != refreshes
 
 
 def main(argv=None) -> None:
@@ -170,27 +189,43 @@ def main(argv=None) -> None:
     for _ in range(args.start):
         driven.step_frame()
         compiled.step_frame()
+    # The compiled substeps first, keeping the launch mode the solver chose for each (small
+    # cloths run on the calling thread), which the driven substeps then follow.
+    modes, last = [], [True]
+    launch, choose, substep = compiled.solver.launch, compiled.solver.launch.choose, compiled.substep
+
+    def chosen():
+        last[0] = choose()
+        return last[0]
+
+    def counted(dt=None):  # the mode of a substep's last try (one that grew its buffers repeats)
+        substep(dt)
+        modes.append(last[0])
+
+    launch.choose, compiled.substep = chosen, counted
+    start = time.perf_counter()
+    for _ in range(args.frames):
+        compiled.step_frame()
+    compiled_wall = time.perf_counter() - start
     timer = StageTimer()
     substeps = rebuilt = refreshed = 0
     wall = time.perf_counter()
     for _ in range(args.frames):
         for _ in range(driven.substeps):
-            rebuild, refresh = driven_substep(driven, timer)
+            rebuild, refresh = driven_substep(driven, timer, modes[substeps])
             substeps += 1
             rebuilt += rebuild
             refreshed += refresh and not rebuild
         driven.frame += 1
         driven.time = driven.frame * driven.frame_dt
     wall = time.perf_counter() - wall
-    start = time.perf_counter()
-    for _ in range(args.frames):
-        compiled.step_frame()
-    compiled_wall = time.perf_counter() - start
     same = np.array_equal(driven.positions, compiled.positions)
     first, last = args.start + 1, args.start + args.frames
     particles = driven.model.particle_count
     print(f"{args.scene} ({particles} particles), frames {first}-{last}, {substeps} substeps:")
     print(f"  lists rebuilt in {rebuilt} substeps, refreshed (not rebuilt) in {refreshed}")
+    parallel = sum(modes[:substeps])
+    print(f"  {parallel} substeps with parallel loops, {substeps - parallel} on the calling thread")
     per = 1e6 / substeps
     print(f"  compiled substep: {per * compiled_wall:8.1f} us, driven {per * wall:8.1f} us")
     print(f"  driven positions bitwise equal to the compiled ones: {same}")
