@@ -13,13 +13,14 @@ runs what the kernel runs); the driven substeps follow the launch mode (parallel
 calling thread) that the compiled ones chose. Each driven call pays the dispatcher's typing of
 its arguments, 10-20 us for the self-collision and collider stages, whose named tuples have
 dozens of fields, and the failsafe's time includes one more check of the skins (`_within_skins`,
-about 30 us at 64 x 64): the driven substep of the lecture at 64 x 64 took 1.3x the compiled one,
-of the pile at 32 x 32 (1024 particles) 1.7-2.8x, so the small stages, and small cloths, read
+about 30 us at 64 x 64): the driven substep of the lecture at 64 x 64 took 1.3-1.6x the
+compiled one, of the pile (1024 particles) 1.7-2.8x, so the small stages, and small cloths, read
 high.
 
     python benchmarks/profile_substep.py                                # the lecture, frames 31-50
     python benchmarks/profile_substep.py --start 7 --frames 13          # its impact
-    python benchmarks/profile_substep.py --scene pile --start 0 --frames 15 --resolution 32
+    python benchmarks/profile_substep.py --resolution 128 --start 25 --frames 5
+    python benchmarks/profile_substep.py --scene pile --start 5 --frames 5
 """
 
 from __future__ import annotations
