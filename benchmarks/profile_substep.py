@@ -13,9 +13,8 @@ runs what the kernel runs); the driven substeps follow the launch mode (parallel
 calling thread) that the compiled ones chose. Each driven call pays the dispatcher's typing of
 its arguments, 10-20 us for the self-collision and collider stages, whose named tuples have
 dozens of fields, and the failsafe's time includes one more check of the skins (`_within_skins`,
-about 30 us at 64 x 64): the driven substep of the lecture at 64 x 64 took 1.3-1.6x the
-compiled one, of the pile (1024 particles) 1.7-2.8x, so the small stages, and small cloths, read
-high.
+about 30 us at 64 x 64): the driven substep of the lecture at 64 x 64 took 1.2x the compiled
+one, of the pile (1024 particles) 1.3-1.55x, so the small stages, and small cloths, read high.
 
     python benchmarks/profile_substep.py                                # the lecture, frames 31-50
     python benchmarks/profile_substep.py --start 7 --frames 13          # its impact
@@ -95,6 +94,14 @@ def driven_substep(sim, timer, parallel: bool) -> tuple[bool, bool]:
     return self_collision.rebuilds != rebuilds, self_collision.stats["refreshes"] != refreshes
 
 
+def _self_contact_response(q, q_out, inv_mass, touched, sc, n_vt, n_all) -> None:
+    """The Gauss-Seidel passes of `solve_self_contacts` over its active pairs, then friction."""
+    for _ in range(sc_kernels.SELF_CONTACT_ITERATIONS):
+        sc_kernels._apply_pairs(q_out, q, inv_mass, touched, sc, n_vt, n_all, np.bool_(False))
+    if sc.friction[0] > 0.0:
+        sc_kernels._apply_pairs(q_out, q, inv_mass, touched, sc, n_vt, n_all, np.bool_(True))
+
+
 def _stages(sim, dt, timer) -> None:
     """The stages of one substep, repeated when the self-collision buffers grew."""
     self_collision = sim.solver.self_collision
@@ -150,14 +157,8 @@ def _stages(sim, dt, timer) -> None:
             lists_ok = timer("self-contact: lists", sc_kernels._ensure_lists, q, q_out, sc)
             if lists_ok:
                 n_vt, n_all = timer("self-contact: activation", sc_kernels._activate, q, q_out, sc)
-
-                def response(q, q_out, inv_mass, touched, sc, n_vt, n_all):
-                    for _ in range(sc_kernels.SELF_CONTACT_ITERATIONS):
-                        sc_kernels._apply_pairs(q_out, q, inv_mass, touched, sc, n_vt, n_all, np.bool_(False))
-                    if sc.friction[0] > 0.0:
-                        sc_kernels._apply_pairs(q_out, q, inv_mass, touched, sc, n_vt, n_all, np.bool_(True))
-
-                timer("self-contact: response", response, q, q_out, inv_mass, touched, sc, n_vt, n_all)
+                response = (q, q_out, inv_mass, touched, sc, n_vt, n_all)
+                timer("self-contact: response", _self_contact_response, *response)
         if a["colliders"].kind.shape[0] > 0:
             collider = (a["colliders"], q, q_out, inv_mass, thickness, *contacts, touched)
             timer("collider response", resolve_contacts, *collider)
@@ -172,13 +173,31 @@ def _stages(sim, dt, timer) -> None:
         assert self_collision.needs_retry()  # the buffers grew: repeat the substep
 
 
+def drive_frames(sim, timer, modes) -> tuple[int, int, int]:
+    """Drive sim's substeps (`driven_substep`) for as many frames as modes holds launch modes.
+    Returns the substeps, and those that rebuilt and those that refreshed (not rebuilt) the
+    lists."""
+    substeps = rebuilt = refreshed = 0
+    while substeps < len(modes):
+        for _ in range(sim.substeps):
+            rebuild, refresh = driven_substep(sim, timer, modes[substeps])
+            substeps += 1
+            rebuilt += rebuild
+            refreshed += refresh and not rebuild
+        sim.frame += 1
+        sim.time = sim.frame * sim.frame_dt
+    return substeps, rebuilt, refreshed
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--scene", default="sphere", help="bundled scene name or .toml file (default sphere)")
     parser.add_argument("--resolution", type=int, help="grid resolution N (N x N) for a grid cloth")
-    parser.add_argument("--start", type=int, default=30, help="frames stepped before the timing (default 30)")
+    parser.add_argument(
+        "--start", type=int, default=30, help="frames stepped before the timing, at least 1 (default 30)"
+    )
     parser.add_argument("--frames", type=int, default=20, help="frames timed (default 20)")
     args = parser.parse_args(argv)
     driven = clothsim.Simulation(scene_for(clothsim, args.scene, args.resolution))
@@ -186,8 +205,14 @@ def main(argv=None) -> None:
         name = driven.solver.name
         print(f"profile_substep: the scene's solver is {name!r}; this profiles xpbd only", file=sys.stderr)
         raise SystemExit(2)
+    if args.start < 1 or args.frames < 1:
+        print(
+            f"profile_substep: --start {args.start}, --frames {args.frames}: both must be at least 1",
+            file=sys.stderr,
+        )
+        raise SystemExit(2)
     compiled = clothsim.Simulation(scene_for(clothsim, args.scene, args.resolution))
-    for _ in range(args.start):
+    for _ in range(args.start - 1):
         driven.step_frame()
         compiled.step_frame()
     # The compiled substeps first, keeping the launch mode the solver chose for each (small
@@ -204,28 +229,25 @@ def main(argv=None) -> None:
         modes.append(last[0])
 
     launch.choose, compiled.substep = chosen, counted
+    # The last frame before the timing is driven untimed: the first call of each stage from
+    # Python loads its kernel from the cache (tens of ms).
+    compiled.step_frame()
+    drive_frames(driven, StageTimer(), modes)
+    modes.clear()
     start = time.perf_counter()
     for _ in range(args.frames):
         compiled.step_frame()
     compiled_wall = time.perf_counter() - start
     timer = StageTimer()
-    substeps = rebuilt = refreshed = 0
     wall = time.perf_counter()
-    for _ in range(args.frames):
-        for _ in range(driven.substeps):
-            rebuild, refresh = driven_substep(driven, timer, modes[substeps])
-            substeps += 1
-            rebuilt += rebuild
-            refreshed += refresh and not rebuild
-        driven.frame += 1
-        driven.time = driven.frame * driven.frame_dt
+    substeps, rebuilt, refreshed = drive_frames(driven, timer, modes)
     wall = time.perf_counter() - wall
     same = np.array_equal(driven.positions, compiled.positions)
     first, last = args.start + 1, args.start + args.frames
     particles = driven.model.particle_count
     print(f"{args.scene} ({particles} particles), frames {first}-{last}, {substeps} substeps:")
     print(f"  lists rebuilt in {rebuilt} substeps, refreshed (not rebuilt) in {refreshed}")
-    parallel = sum(modes[:substeps])
+    parallel = sum(modes)
     print(f"  {parallel} substeps with parallel loops, {substeps - parallel} on the calling thread")
     per = 1e6 / substeps
     print(f"  compiled substep: {per * compiled_wall:8.1f} us, driven {per * wall:8.1f} us")
