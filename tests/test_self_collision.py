@@ -434,11 +434,10 @@ def test_rebuild_leads_build_positions_along_each_vertex_step():
     """A sheet whose half at x > 0.5 steps 4 mm down per substep while the other half stays: every
     vertex moves 2 mm per substep against the mean, its half-skin is SKIN_GROWTH half steps (4 mm)
     and its build position one step ahead of the middle of the first path (as far as
-    SKIN_LEAD_REACH lets it lead). Its
-    deviation from it is then 3 mm over the first substep, 1 mm over the second, 3 mm over the
-    third and 5 mm (out of the skin) over the fourth: the lists, which hold exactly the pairs a
-    search at the build positions finds, last three substeps of steady motion where lists built
-    at the middle of the path last two."""
+    SKIN_LEAD_REACH lets it lead). Its deviation from it is then 3 mm over the first substep, 1 mm
+    over the second, 3 mm over the third and 5 mm (out of the skin) over the fourth: the lists,
+    which hold exactly the pairs a search at the build positions finds, last three substeps of
+    steady motion where lists built at the middle of the path last two."""
     sheet = grid_cloth((0.2, 0.2), (10, 10), (0.5, 0.0, 0.0))
     model = _model(sheet.rest_q, sheet.tri_indices)
     sc = SelfCollision(model)
@@ -453,9 +452,8 @@ def test_rebuild_leads_build_positions_along_each_vertex_step():
     np.testing.assert_allclose(a.skin, SKIN_GROWTH * half, rtol=1e-12)
     lead = min(SKIN_LEAD, SKIN_LEAD_REACH * SKIN_GROWTH / 2.0 - 0.5)
     assert lead == pytest.approx(1.0)
-    listed_vt = {tuple(p) for p in a.vt_pairs[: a.counts[0]].tolist()}
-    listed_ee = {tuple(p) for p in a.ee_pairs[: a.counts[1]].tolist()}
-    assert (listed_vt, listed_ee) == _searched_anew(a)
+    listed_vt, listed_ee = _listed_pairs(a)
+    assert (set(listed_vt), set(listed_ee)) == _searched_anew(a)
     for k, deviation in enumerate([0.003, 0.001, 0.003, 0.005]):
         within = _within_skins(rest + k * step, rest + (k + 1) * step, a)
         np.testing.assert_allclose(a.deviation, deviation, rtol=1e-9)
@@ -643,6 +641,15 @@ def _close_pairs(q, tris, edges, reach):
     return vt, ee
 
 
+def _listed_pairs(a):
+    """The (vertex-triangle, edge-edge) pairs that arrays a list, in list order, as lists of
+    tuples."""
+    return (
+        [tuple(p) for p in a.vt_pairs[: a.counts[0]].tolist()],
+        [tuple(p) for p in a.ee_pairs[: a.counts[1]].tolist()],
+    )
+
+
 def _searched_anew(a):
     """The (vertex-triangle, edge-edge) pair sets that a rebuild's search finds at the build
     positions and half-skins of arrays a, searched on a copy with room enough."""
@@ -654,9 +661,8 @@ def _searched_anew(a):
     b.neighbour_bound[:] = -np.inf  # every neighbour pair tested exactly
     _build_lists(b)
     assert not b.counts[3]  # no overflow
-    return {tuple(p) for p in b.vt_pairs[: b.counts[0]].tolist()}, {
-        tuple(p) for p in b.ee_pairs[: b.counts[1]].tolist()
-    }
+    vt, ee = _listed_pairs(b)
+    return set(vt), set(ee)
 
 
 def test_lists_hold_every_touching_pair_at_every_substep(tmp_path):
@@ -674,8 +680,7 @@ def test_lists_hold_every_touching_pair_at_every_substep(tmp_path):
         sim.substep()
         a = sc.arrays
         vt, ee = _close_pairs(sim.state.particle_q.astype(np.float64), tris, edges, THICKNESS)
-        listed_vt = [tuple(p) for p in a.vt_pairs[: a.counts[0]].tolist()]
-        listed_ee = [tuple(p) for p in a.ee_pairs[: a.counts[1]].tolist()]
+        listed_vt, listed_ee = _listed_pairs(a)
         assert len(set(listed_vt)) == len(listed_vt) and len(set(listed_ee)) == len(listed_ee)
         assert vt <= set(listed_vt) and ee <= set(listed_ee)
         full_vt, full_ee = _searched_anew(a)
@@ -711,10 +716,10 @@ def test_refresh_lists_what_a_search_anew_finds():
     assert _ensure_lists(rest, target, a)
     assert sc.stats["rebuilds"] == rebuilds and sc.stats["refreshes"] == 1
     assert sc.stats["refreshed_vertices"] == len(patch)
-    listed_vt = [tuple(p) for p in a.vt_pairs[: a.counts[0]].tolist()]
-    listed_ee = [tuple(p) for p in a.ee_pairs[: a.counts[1]].tolist()]
+    listed_vt, listed_ee = _listed_pairs(a)
     assert len(set(listed_vt)) == len(listed_vt) and len(set(listed_ee)) == len(listed_ee)
-    assert sum(v in set(patch.tolist()) for v, _ in listed_vt) > len(patch)  # the patch over the lower sheet
+    moved = set(patch.tolist())
+    assert sum(v in moved for v, _ in listed_vt) > len(patch)  # the patch over the lower sheet
     assert (set(listed_vt), set(listed_ee)) == _searched_anew(a)
 
 
