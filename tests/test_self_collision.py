@@ -151,12 +151,11 @@ def test_triangle_axis_rejects_only_triangles_at_least_the_reach_apart():
     is at least the sum of the paddings away (so is every pair of items they hold), and it rejects
     many."""
     rng = np.random.default_rng(11)
-    tris = np.array([[0, 1, 2], [3, 4, 5]])
     rejected = 0
     for _ in range(6000):
         q = rng.uniform(-0.01, 0.01, size=(6, 3))
         pad = rng.uniform(0.0002, 0.005, size=2)
-        if _triangles_apart(q, pad, tris, 0, 0, 1):
+        if _triangles_apart(q, pad, 0, 1, 0, 1, 2, 3, 4, 5):
             rejected += 1
             assert _triangle_distance(q, (0, 1, 2), (3, 4, 5)) >= pad.sum()
     assert rejected > 300

@@ -782,21 +782,24 @@ def _ee_apart(qb, a0, a1, b0, b1, reach) -> bool:
 
 
 @njit(cache=True, inline="always")
-def _triangles_apart(qb, pad, tris, t0, t1, t2) -> bool:
-    """`_axis_apart` for triangles t1 and t2 (items t0 + t1 and t0 + t2) along the axis through
+def _triangles_apart(qb, pad, k1, k2, a1, b1, c1, a2, b2, c2) -> bool:
+    """`_axis_apart` for triangles a1 b1 c1 and a2 b2 c2 (items k1 and k2) along the axis through
     their centroids, with the reach of their boxes' paddings added (thickness plus each one's
     largest half-skin): no pair of the items they own can then be within reach either, since an
     item's points lie in its triangle and an item pair's reach is at most that sum. In a flat
     sheet it rejects almost all the triangles near one another that share no vertex (the lecture
-    at 64 x 64, frame 18: 26.6 of 27.8 thousand), before their items are tested one by one."""
-    a1, b1, c1 = tris[t1, 0], tris[t1, 1], tris[t1, 2]
-    a2, b2, c2 = tris[t2, 0], tris[t2, 1], tris[t2, 2]
+    at 64 x 64, frame 18: 26.6 of 27.8 thousand), before their items are tested one by one. The
+    search passes the corners from its bucket's arrays: reading them from the triangle rows
+    instead took its serial search 1.07-1.09x the time on saved states (the lecture at 128 x 128
+    at rest, frame 28, where 135 thousand pairs are tested, and at 64 x 64 at its impact, frame
+    12, 80 thousand; the same lists); whole runs were within their noise (`compare_builds.py`:
+    0.995 at 128 x 128, frames 2-40, 1.007 over the impact at 64 x 64)."""
     g1, g2 = _centroid(qb, a1, b1, c1), _centroid(qb, a2, b2, c2)
     m = sub3(g2, g1)
     x1, y1, z1 = sub3(_row(qb, a1), g1), sub3(_row(qb, b1), g1), sub3(_row(qb, c1), g1)
     x2, y2, z2 = sub3(g2, _row(qb, a2)), sub3(g2, _row(qb, b2)), sub3(g2, _row(qb, c2))
     extent = max(dot3(x1, m), dot3(y1, m), dot3(z1, m)) + max(dot3(x2, m), dot3(y2, m), dot3(z2, m))
-    return _axis_apart(m, extent, pad[t0 + t1] + pad[t0 + t2])
+    return _axis_apart(m, extent, pad[k1] + pad[k2])
 
 
 @njit(cache=True, inline="always")
@@ -982,8 +985,9 @@ def _bucket_pairs(g, order, p0, p1, vt0, vt1, ee0, ee1) -> tuple[int, int]:
                     n_vc = 0
                     n_ec = 0
                     for f2 in range(found):
-                        t2 = tri[partner[f2]]
-                        if _triangles_apart(qb, pad, tris, t0, t1, t2):
+                        p2 = partner[f2]
+                        t2 = tri[p2]
+                        if _triangles_apart(qb, pad, t0 + t1, t0 + t2, u0, u1, u2, c0[p2], c1[p2], c2[p2]):
                             continue
                         # The vertices each triangle owns against the other triangle (which
                         # holds none of them, nor an end of an edge of the first).
