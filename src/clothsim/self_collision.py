@@ -136,7 +136,10 @@ rest neighbour is listed whatever the skin, and a longer one rebuilds less often
 
 SKIN_GAP_FRACTION = 0.9
 """`skin_floor` keeps the reach (thickness plus two half-skins) below this fraction of the rest
-distance between the nearest primitives that share no vertex."""
+distance between the nearest primitives that share no vertex. 0.95 (a half-skin of 0.645 mm
+instead of 0.505 on the lecture at 128 x 128) took its frames 2-40 17.2-17.7 s against
+17.1-19.0 (360 rebuilds against 373): at rest there it is the moving vertices' grown skins that
+run out, not the floor."""
 
 SKIN_GROWTH = 4.0
 """A vertex's half-skin, in multiples of its displacement (relative to the cloth's mean motion)
@@ -212,7 +215,11 @@ round; then the near triangles, about 5.5 us a vertex, gathering their items, 2.
 them, 5.5).
 Searching the vertices of a refresh of 8 or more in four parallel chunks, packed in order (the
 same lists bit for bit), took the rest 0.967-0.986 of the time, the impact (frames 8-20) 0.996
-and the pile 1.005 (`compare_builds.py`, two threads): too little of a refresh is shared."""
+and the pile 1.005 (`compare_builds.py`, two threads): too little of a refresh is shared.
+1024 (where a rebuild of the lecture at 128 x 128 costs about as much as refreshing 2000
+vertices) took its frames 2-40 18.9 s against 17.1-19.0 (344 rebuilds against 373, ten times the
+vertices refreshed): at rest there about 4000 of the 16 thousand vertices move 0.2 mm or more a
+substep, and refreshing them one at a time costs what the rebuilds cost."""
 
 REFRESH_MOVED_FRACTION = 0.25
 """The lists are rebuilt, not refreshed, when a refresh would leave more than this fraction of the
@@ -252,7 +259,11 @@ _CELL_FACTOR = 1.0
 """Grid cell size in units of (mean edge length + twice the median vertex padding). On saved states
 of the lecture at 64 x 64 (frames 12 and 45) 0.7 gives the grid 1.8x the entries (93 against 52
 thousand) and 1.3 leaves 0.72 of them, and none of 0.7, 0.85 and 1.3 searched clearly faster than
-1.0 (the differences within the noise of one-off timings)."""
+1.0 (the differences within the noise of one-off timings). At 128 x 128 at rest (frame 28: 199
+thousand entries, 17.6 a bucket searched) the serial search took about 1.4x the time with 0.7,
+1.2x with 0.8 and 0.9x with 1.15 and 1.3; whole runs with 1.3 (`compare_builds.py`, the lists'
+order and so the bits differ after frame 10): the lecture at 128 x 128 0.968 (frames 2-40), at
+64 x 64 1.027, the pile 0.918 (214 rebuilds against 224), so no clear gain."""
 
 _UNKNOWN = 2
 """`*_rest_close` value of a pair whose rest distance has not been needed yet."""
@@ -2548,12 +2559,14 @@ def skin_floor(rest_q: np.ndarray, tri_indices: np.ndarray, thickness: float) ->
     pairs); the pile's first 0.5 s at 64 x 64, self-collision 5.6 -> 4.1 ms per substep (rebuilds
     406 -> 236). A skin shorter than one thickness that keeps the reach short of the gap, against
     1.0 that lists every rest neighbour: the lecture at 128 x 128 (cotton, 4 mm, gap 5.6 mm), 44
-    frames in 20.1-20.3 s against 38.1-38.4 s (two runs each; at rest 1.2 instead of 183
-    thousand vertex-triangle pairs listed); leather (6 mm) at 64 x 64 (gap 11.1 mm), 59 frames in
-    2.37-2.43 s against 3.37-3.53 s; the pile at 128 x 128, 30.3-30.7 against 26.4-31.6 ms per
-    substep (noise; rebuilds 245 -> 433). Where no skin keeps the reach short of the gap, a short
-    one only rebuilds more often: the pile's first 0.4 s at 256 x 256 (gap 2.8 mm), 269 ms per
-    substep with a quarter of the thickness against 242 with 1.0 (rebuilds 182 -> 313).
+    frames in 20.1-20.3 s against 38.1-38.4 s (two runs each; at rest 1.2 instead of 183 thousand
+    vertex-triangle pairs listed; again in 2026-12, frames 2-40, 19.0 against 28.7 s, with 180 and
+    412 thousand vertex-triangle and edge-edge pairs listed at the end); leather (6 mm) at 64 x 64
+    (gap 11.1 mm), 59 frames in 2.37-2.43 s against 3.37-3.53 s; the pile at 128 x 128, 30.3-30.7
+    against 26.4-31.6 ms per substep (noise; rebuilds 245 -> 433). Where no skin keeps the reach
+    short of the gap, a short one only rebuilds more often: the pile's first 0.4 s at 256 x 256 (gap
+    2.8 mm), 269 ms per substep with a quarter of the thickness against 242 with 1.0 (rebuilds
+    182 -> 313).
     """
     fine = 0.5 * SKIN_FINE_FACTOR * thickness
     if len(tri_indices) == 0:
