@@ -2560,7 +2560,7 @@ def skin_floor(rest_q: np.ndarray, tri_indices: np.ndarray, thickness: float) ->
     406 -> 236). A skin shorter than one thickness that keeps the reach short of the gap, against
     1.0 that lists every rest neighbour: the lecture at 128 x 128 (cotton, 4 mm, gap 5.6 mm), 44
     frames in 20.1-20.3 s against 38.1-38.4 s (two runs each; at rest 1.2 instead of 183 thousand
-    vertex-triangle pairs listed; again in 2026-12, frames 2-40, 19.0 against 28.7 s, with 180 and
+    vertex-triangle pairs listed; measured again over frames 2-40: 19.0 against 28.7 s, with 180 and
     412 thousand vertex-triangle and edge-edge pairs listed at the end); leather (6 mm) at 64 x 64
     (gap 11.1 mm), 59 frames in 2.37-2.43 s against 3.37-3.53 s; the pile at 128 x 128, 30.3-30.7
     against 26.4-31.6 ms per substep (noise; rebuilds 245 -> 433). Where no skin keeps the reach
