@@ -261,9 +261,9 @@ of the lecture at 64 x 64 (frames 12 and 45) 0.7 gives the grid 1.8x the entries
 thousand) and 1.3 leaves 0.72 of them, and none of 0.7, 0.85 and 1.3 searched clearly faster than
 1.0 (the differences within the noise of one-off timings). At 128 x 128 at rest (frame 28: 199
 thousand entries, 17.6 a bucket searched) the serial search took about 1.4x the time with 0.7,
-1.2x with 0.8 and 0.9x with 1.15 and 1.3; whole runs with 1.3 (`compare_builds.py`, the lists'
-order and so the bits differ after frame 10): the lecture at 128 x 128 0.968 (frames 2-40), at
-64 x 64 1.027, the pile 0.918 (214 rebuilds against 224), so no clear gain."""
+1.2x with 0.8 and 0.9x with 1.15 and 1.3; whole runs with 1.3 (`compare_builds.py`; the lists'
+order, and so the bits, differ from frame 8 or 11 on): the lecture at 128 x 128 0.968 (frames
+2-40), at 64 x 64 1.027, the pile 0.918 (214 rebuilds against 224), so no clear gain."""
 
 _UNKNOWN = 2
 """`*_rest_close` value of a pair whose rest distance has not been needed yet."""
