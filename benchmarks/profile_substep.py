@@ -243,9 +243,9 @@ def main(argv=None) -> None:
     substeps, rebuilt, refreshed = drive_frames(driven, timer, modes)
     wall = time.perf_counter() - wall
     same = np.array_equal(driven.positions, compiled.positions)
-    first, last = args.start + 1, args.start + args.frames
+    first_frame, last_frame = args.start + 1, args.start + args.frames
     particles = driven.model.particle_count
-    print(f"{args.scene} ({particles} particles), frames {first}-{last}, {substeps} substeps:")
+    print(f"{args.scene} ({particles} particles), frames {first_frame}-{last_frame}, {substeps} substeps:")
     print(f"  lists rebuilt in {rebuilt} substeps, refreshed (not rebuilt) in {refreshed}")
     parallel = sum(modes)
     print(f"  {parallel} substeps with parallel loops, {substeps - parallel} on the calling thread")
