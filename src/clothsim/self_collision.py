@@ -213,6 +213,7 @@ of the substeps refresh, about 16 vertices at the median, in about 70 + 85 per r
 vertex (serial: finding the vertices out, dropping their pairs and the deviations after each
 round; then the near triangles, about 5.5 us a vertex, gathering their items, 2.7, and testing
 them, 5.5).
+
 Searching the vertices of a refresh of 8 or more in four parallel chunks, packed in order (the
 same lists bit for bit), took the rest 0.967-0.986 of the time, the impact (frames 8-20) 0.996
 and the pile 1.005 (`compare_builds.py`, two threads): too little of a refresh is shared.
