@@ -3,15 +3,23 @@ kernel never runs with stale machine code of a function it calls from another, e
 
 from __future__ import annotations
 
+import inspect
+import json
 import os
 import shutil
+import subprocess
+import sys
 import time
 from pathlib import Path
 
 import numba
+import numpy as np
 
 import clothsim
 from clothsim import kernel_cache
+from clothsim.solvers.common import SELF_CONTACT_STAGE
+from clothsim.solvers.mass_spring import MassSpringSolver, mass_spring_substep
+from clothsim.solvers.xpbd import XPBDSolver, xpbd_substep
 
 PACKAGE = Path(clothsim.__file__).resolve().parent
 
@@ -92,3 +100,77 @@ def test_configure_falls_back_where_no_directory_can_be_made(tmp_path, monkeypat
     monkeypatch.setattr(numba.config, "CACHE_DIR", "unchanged")
     assert kernel_cache.configure() is None
     assert numba.config.CACHE_DIR == "unchanged"
+
+
+# A first compile in two processes (`kernel_cache.compile_kernel`), on a small kernel that calls
+# one stage: vertex_normals calls scatter_vertex_normals. Run in a new Python process whose
+# NUMBA_CACHE_DIR is empty, the only way to have a cold cache (Numba fixes a kernel's cache
+# directory when the kernel is defined, at import).
+_FIRST_COMPILE = """
+import json, logging, sys
+import numpy as np
+from clothsim import kernel_cache
+notices = []
+handler = logging.Handler()
+handler.emit = lambda record: notices.append(record.getMessage())
+logging.getLogger("clothsim").addHandler(handler)
+logging.getLogger("clothsim").setLevel(logging.INFO)
+from clothsim.solvers import common
+if sys.argv[1] == "warm":  # a warm start must not start a helper
+    def refuse(jobs):
+        raise AssertionError("helper started")
+    kernel_cache._start_helper = refuse
+q = np.array([[0, 0, 0], [1, 0, 0], [1, 0, 1], [0, 0, 1]], np.float32)
+tris = np.array([[0, 2, 1], [0, 3, 2]], np.int32)
+normals = np.zeros_like(q)
+args = (q, tris, normals)
+kernel = common.vertex_normals
+types = tuple(kernel.typeof_pyval(a) for a in args)
+stage = (common.scatter_vertex_normals, "q tri_indices normals")
+kernel_cache.compile_kernel(kernel, types, args, (stage,), ())
+kernel.overloads[types].entry_point(*args)
+stats = common.scatter_vertex_normals.stats
+print(json.dumps({
+    "normals": normals.tolist(),
+    "stage_hits": sum(stats.cache_hits.values()),
+    "stage_misses": sum(stats.cache_misses.values()),
+    "kernel_hits": sum(kernel.stats.cache_hits.values()),
+    "marked": kernel_cache.compiled_marker(kernel, types).exists(),
+    "notices": notices,
+}))
+"""
+
+
+def _first_compile(cache: Path, mode: str) -> dict:
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(cache))
+    done = subprocess.run(
+        [sys.executable, "-c", _FIRST_COMPILE, mode], env=env, capture_output=True, text=True, check=True
+    )
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def test_a_first_compile_leaves_a_stage_to_a_helper_process(tmp_path):
+    """On an empty cache the helper process compiles the stage into the cache, so this process's
+    compile of the kernel loads it (a cache hit, no miss) and marks the kernel compiled; the
+    kernel computes what it should (unit normals of a flat square, +y). A second start finds the
+    marker, starts no helper and loads the kernel itself from the cache. Only the first compile
+    logs its notice (which the command line prints)."""
+    cold = _first_compile(tmp_path / "cache", "cold")
+    assert cold["stage_hits"] == 1 and cold["stage_misses"] == 0 and cold["marked"]
+    assert len(cold["notices"]) == 1 and "compiling the kernels" in cold["notices"][0]
+    assert np.allclose(cold["normals"], [[0.0, 1.0, 0.0]] * 4)
+    warm = _first_compile(tmp_path / "cache", "warm")
+    assert warm["kernel_hits"] == 1 and warm["stage_misses"] == 0 and warm["marked"]
+    assert warm["notices"] == []
+    assert warm["normals"] == cold["normals"]
+
+
+def test_compile_stages_name_the_substep_kernels_parameters():
+    """Each stage that a solver's first compile splits off (`compile_kernel`) is given by the names
+    of its substep kernel's parameters, one for each parameter of the stage."""
+    for solver, kernel in ((XPBDSolver, xpbd_substep), (MassSpringSolver, mass_spring_substep)):
+        names = set(inspect.signature(kernel.py_func).parameters)
+        for stage, params in (SELF_CONTACT_STAGE, *solver.compile_stages):
+            given = params.split()
+            assert set(given) <= names, (solver.name, stage.py_func.__name__)
+            assert len(given) == len(inspect.signature(stage.py_func).parameters), stage.py_func.__name__

@@ -232,3 +232,29 @@ def test_python_api_matches_design(tmp_out):
     assert scene.cloth.resolution == (64, 64)
     out = sim.run(out=tmp_out)
     assert clothsim.load_result(out).frame_count == 4  # frame 1 (already simulated) + 3 more
+
+
+@pytest.mark.parametrize("quiet", [False, True])
+def test_run_prints_the_librarys_notice_of_a_first_compile(tmp_path, capsys, monkeypatch, quiet):
+    """A first compile of the kernels logs a notice (`clothsim.kernel_cache.compile_kernel`, here
+    logged by a stand-in during the first frame): `clothsim run` prints it as a line of its own
+    on stderr, not with --quiet, and leaves the logger as it found it."""
+    import logging
+
+    scene = tmp_path / "small.toml"
+    scene.write_text("[simulation]\nduration = 0.1\n[cloth]\nresolution = [8, 8]\n")
+    step_frame = clothsim.Simulation.step_frame
+
+    def first_frame_compiles(self):
+        if self.frame == 0:
+            logging.getLogger("clothsim.kernel_cache").info("compiling the kernels (stand-in)")
+        step_frame(self)
+
+    monkeypatch.setattr(clothsim.Simulation, "step_frame", first_frame_compiles)
+    logger = logging.getLogger("clothsim")
+    handlers, level = list(logger.handlers), logger.level
+    args = ["run", str(scene), "--out", str(tmp_path / "r")] + (["--quiet"] if quiet else [])
+    assert main(args) == 0
+    lines = capsys.readouterr().err.splitlines()
+    assert ("clothsim: compiling the kernels (stand-in)" in lines) != quiet
+    assert logger.handlers == handlers and logger.level == level

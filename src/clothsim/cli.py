@@ -18,6 +18,7 @@ a result directory written by `run`. Bad input and a missing optional dependency
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 import time
 from dataclasses import replace
@@ -176,6 +177,12 @@ def simulate(scene: Scene, out: str | None, *, quiet: bool, video: bool = False,
 
     first_frame = [0.0]
     rendering = [0.0]  # seconds spent rendering the frames, which the run's wall time includes
+    # The library's notices (a first compile of the kernels) above the bar.
+    logger, notices = logging.getLogger("clothsim"), _BarNotices(bar)
+    level = logger.level
+    if not quiet:
+        logger.addHandler(notices)
+        logger.setLevel(logging.INFO)
 
     def on_frame(done: int, _total: int) -> None:
         if recorder is not None:
@@ -201,11 +208,26 @@ def simulate(scene: Scene, out: str | None, *, quiet: bool, video: bool = False,
             file=sys.stderr,
         )
         return EXIT_INTERRUPTED
+    finally:
+        logger.removeHandler(notices)
+        logger.setLevel(level)
     bar.close()
     wall = time.perf_counter() - started
     videos = "".join(f", {p}" for p in recorder.targets) if recorder else ""
     print(summary_line(total, sim.time, wall, first_frame[0], f"{out_dir}{videos}", rendering=rendering[0]))
     return EXIT_OK
+
+
+class _BarNotices(logging.Handler):
+    """Prints the library's INFO messages (`clothsim.kernel_cache`: the kernels are being
+    compiled) as lines of their own above a tqdm progress bar, which redraws itself below."""
+
+    def __init__(self, bar):
+        super().__init__(logging.INFO)
+        self.bar = bar
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.bar.write(f"clothsim: {record.getMessage()}", file=sys.stderr)
 
 
 def summary_line(

@@ -22,23 +22,38 @@ version. So such calls pass `np.int64(...)` or `np.bool_(...)`, which are plain 
 On the lecture's scene 10 of the 58 versions compiled were such duplicates, among them one of
 self-collision's largest kernels (`_search_refreshed`, 14-20 s to compile); see the README
 (Performance) for the cold start.
+
+A first compile on an empty cache takes minutes, each kernel on one core, and half of it goes to
+one stage of the substep, self-contact (`compile_kernel`). So a solver's substep kernel is
+compiled in two processes there: a helper process compiles that stage into the cache while this
+one compiles the other stages, and the substep kernel, compiled last, then loads them all from
+the cache. A marker file beside the cached kernels says that a substep kernel was compiled for
+these argument types before, so a warm start compiles nothing and starts no process.
 """
 
 from __future__ import annotations
 
 import hashlib
+import importlib
+import inspect
+import logging
 import os
+import pickle
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numba
 
-__all__ = ["CACHE_KEEP", "source_digest", "cache_root", "configure"]
+__all__ = ["CACHE_KEEP", "source_digest", "cache_root", "configure", "compile_kernel", "compiled_marker"]
 
 CACHE_KEEP = 8
 """How many of the most recently used cache directories (one per version of the sources) stay."""
 
 _PREFIX = "kernels-"
+
+_log = logging.getLogger(__name__)
 
 
 def source_digest(package: Path) -> str:
@@ -74,6 +89,100 @@ def configure() -> Path | None:
             shutil.rmtree(old, ignore_errors=True)
     numba.config.CACHE_DIR = str(directory)
     return directory
+
+
+def compiled_marker(kernel, types) -> Path | None:
+    """The marker file that says `kernel` was compiled for the argument types `types` into the
+    current cache directory (None where Numba has no cache directory set: then nothing is
+    marked and every compile is the plain one)."""
+    if not numba.config.CACHE_DIR:
+        return None
+    name = f"{kernel.py_func.__module__}.{kernel.py_func.__qualname__}"
+    key = hashlib.sha256(str(types).encode()).hexdigest()[:16]
+    return Path(numba.config.CACHE_DIR) / "compiled" / f"{name}-{key}"
+
+
+def compile_kernel(kernel, types, args, helper=(), own=()) -> None:
+    """Compile the Numba dispatcher `kernel` for the argument types `types` (those of args).
+
+    helper and own: stages that kernel calls, as (dispatcher, the names of the parameters of
+    kernel that it passes them, separated by spaces), for a first compile (no marker,
+    `compiled_marker`): the helper stages are compiled into the cache by another Python process
+    (`_compile_jobs`), the own ones here, at the same time; then kernel, whose compile finds
+    every stage compiled. A stage whose types differ from those of kernel's call is compiled
+    again there, so the split can make a first compile slower than one in one process, never
+    wrong. Without a marker path, or once marked, kernel.compile(types) alone, which loads the
+    cache.
+    A first compile logs a message at INFO level (logger `clothsim.kernel_cache`), which the
+    command line prints.
+    """
+    marker = compiled_marker(kernel, types)
+    if marker is None or marker.exists() or not helper:
+        kernel.compile(types)
+    else:
+        _log.info(
+            "compiling the kernels into the cache, in two processes: the first run after installing or "
+            "changing clothsim takes a few minutes, later runs load them"
+        )
+        names = list(inspect.signature(kernel.py_func).parameters)
+
+        def stage_types(stage):
+            fn, params = stage
+            return tuple(fn.typeof_pyval(args[names.index(p)]) for p in params.split())
+
+        jobs = [(fn.py_func.__module__, fn.py_func.__qualname__, stage_types((fn, p))) for fn, p in helper]
+        child = _start_helper(jobs)
+        try:
+            for stage in own:
+                stage[0].compile(stage_types(stage))
+            if child is not None:
+                child.wait()
+        finally:
+            if child is not None and child.poll() is None:
+                child.kill()
+                child.wait()
+        kernel.compile(types)
+    if marker is not None:
+        try:
+            marker.parent.mkdir(parents=True, exist_ok=True)
+            marker.touch()
+        except OSError:  # a read-only cache: the next start compiles in one process again
+            pass
+
+
+def _start_helper(jobs) -> subprocess.Popen | None:
+    """A Python process that imports this clothsim, from where it was imported here, with the same
+    cache directory and compiles the jobs ((module, name, argument types) each) into the cache
+    (`_compile_jobs`); None when it cannot be started (then kernel's compile does it all)."""
+    root = str(Path(__file__).resolve().parent.parent)
+    code = f"import sys; sys.path.insert(0, {root!r}); import clothsim.kernel_cache as k; k._compile_jobs()"
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(numba.config.CACHE_DIR))
+    try:
+        payload = pickle.dumps(jobs)
+        child = subprocess.Popen(
+            [sys.executable, "-c", code],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            env=env,
+        )
+    except (OSError, pickle.PicklingError):
+        return None
+    try:
+        child.stdin.write(payload)
+        child.stdin.close()
+    except OSError:  # it has already exited
+        child.kill()
+        child.wait()
+        return None
+    return child
+
+
+def _compile_jobs() -> None:
+    """The helper process of `compile_kernel`: compile each (module, name, argument types) read
+    from stdin (a pickled list) into the cache."""
+    for module, name, types in pickle.load(sys.stdin.buffer):
+        getattr(importlib.import_module(module), name).compile(types)
 
 
 configure()

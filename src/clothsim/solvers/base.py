@@ -7,8 +7,9 @@ import time
 import numba
 import numpy as np
 
+from clothsim import kernel_cache
 from clothsim.self_collision import SelfCollision
-from clothsim.solvers.common import normal_gather
+from clothsim.solvers.common import SELF_CONTACT_STAGE, normal_gather
 from clothsim.solvers.launch import LaunchChooser
 
 __all__ = ["Solver"]
@@ -33,6 +34,11 @@ class Solver:
     """
 
     name = "solver"
+
+    compile_stages = ()
+    """The stages that the substep kernel calls, as `clothsim.solvers.common.SELF_CONTACT_STAGE`,
+    but for self-contact: a first compile compiles them in this process while a helper process
+    compiles self-contact (`clothsim.kernel_cache.compile_kernel`)."""
 
     def __init__(self, model):
         # Scratch buffers, allocated once: nothing is allocated on the hot path.
@@ -100,7 +106,7 @@ class Solver:
         ):
             types = tuple(kernel.typeof_pyval(a) for a in args)
             if types not in kernel.overloads:
-                kernel.compile(types)
+                kernel_cache.compile_kernel(kernel, types, args, (SELF_CONTACT_STAGE,), self.compile_stages)
             self._entry = kernel.overloads[types].entry_point
             self._entry_key = (tuples, arrays)  # holds the tuples: `is` cannot match a new one
         self._entry(*args)

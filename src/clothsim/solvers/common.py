@@ -9,7 +9,7 @@ import numpy as np
 from numba import njit, prange
 
 from clothsim.constraints import EPSILON_LENGTH
-from clothsim.contact import resolve_contacts
+from clothsim.contact import detect_contacts, resolve_contacts
 from clothsim.self_collision import prevent_self_crossing, solve_self_contacts
 
 __all__ = [
@@ -21,6 +21,8 @@ __all__ = [
     "integrate_and_predict",
     "velocities_from_positions",
     "resolve_all_contacts",
+    "SELF_CONTACT_STAGE",
+    "SUBSTEP_STAGES",
     "drag_normal_velocity",
     "FUSED_MULTIPLY_ADD",
 ]
@@ -195,6 +197,28 @@ def resolve_all_contacts(
         )
     if lists_ok:
         prevent_self_crossing(q_prev, q, inv_mass, touched, sc)
+
+
+SELF_CONTACT_STAGE = (solve_self_contacts, "q q_out inv_mass touched self_collision")
+"""The self-contact stage as both solvers' substep kernels call it (through `resolve_all_contacts`):
+the stage and the names of the kernel's parameters it is passed. Half of a first compile on an
+empty cache (98 of 200 s for the lecture's scene), which a helper process compiles while this one
+compiles the others (`clothsim.kernel_cache.compile_kernel`)."""
+
+SUBSTEP_STAGES = (
+    (accumulate_vertex_normals, "q tri_indices normals normal_starts normal_incident tri_normals"),
+    (
+        detect_contacts,
+        "colliders q q_out thickness contact_particle contact_collider contact_count",
+    ),
+    (
+        resolve_contacts,
+        "colliders q q_out inv_mass thickness contact_particle contact_collider contact_count touched",
+    ),
+    (prevent_self_crossing, "q q_out inv_mass touched self_collision"),
+)
+"""The other stages that both solvers' substep kernels call with the same parameters, as
+SELF_CONTACT_STAGE: compiled in this process while the helper compiles self-contact."""
 
 
 @njit(cache=True, parallel=True)

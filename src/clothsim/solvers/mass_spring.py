@@ -43,6 +43,7 @@ from clothsim.model import GRID_DIRECTIONS, grid_rows
 from clothsim.solvers.base import Solver
 from clothsim.solvers.common import (
     FUSED_MULTIPLY_ADD,
+    SUBSTEP_STAGES,
     accumulate_vertex_normals,
     drag_normal_velocity,
     integrate_and_predict,
@@ -538,6 +539,20 @@ class MassSpringSolver(Solver):
     """Structural, shear and bending springs with dampers; semi-implicit Euler."""
 
     name = "mass-spring"
+
+    compile_stages = SUBSTEP_STAGES + (
+        (
+            stencil_forces_and_predict,
+            "q qd inv_mass gravity normals drag dt stencil_offsets stencil_rest "
+            "stencil_stiffness stencil_damping stencil_scratch q_out qd_out",
+        ),
+        (
+            spring_accelerations,
+            "q qd inv_mass gravity adjacency_offsets adjacency adjacency_rest "
+            "adjacency_stiffness adjacency_damping accel",
+        ),
+        (integrate_and_predict, "q qd accel inv_mass normals drag dt q_out qd_out"),
+    )
 
     def __init__(self, model, *, layout: str = "auto"):
         """layout: "auto" (the grid stencil for a grid cloth, else adjacency lists), "stencil" or

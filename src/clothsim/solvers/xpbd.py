@@ -71,6 +71,7 @@ from clothsim.model import grid_rows
 from clothsim.solvers.base import Solver
 from clothsim.solvers.common import (
     FUSED_MULTIPLY_ADD,
+    SUBSTEP_STAGES,
     accumulate_vertex_normals,
     integrate_and_predict,
     resolve_all_contacts,
@@ -896,6 +897,27 @@ class XPBDSolver(Solver):
     """
 
     name = "xpbd"
+
+    compile_stages = SUBSTEP_STAGES + (
+        (integrate_and_predict, "q qd gravity inv_mass normals drag dt q_out qd_out"),
+        (
+            solve_distance_stencil,
+            "q_out q inv_mass stencil_rows stencil_rest stencil_stiffness stencil_lambda "
+            "stencil_work grid_nx stretch_iterations damping_time dt parallel",
+        ),
+        (
+            solve_distance_constraints,
+            "q_out q inv_mass spring_indices spring_rest spring_stiffness spring_lambda "
+            "damping_time spring_blocks spring_block_colors stretch_iterations dt parallel",
+        ),
+        (
+            solve_bending_constraints,
+            "q_out q inv_mass bend_indices bend_weights bend_flat_scale bend_flat_inv_den "
+            "bend_cos_rest bend_sin_rest bend_stiffness damping_time bend_blocks "
+            "bend_block_colors dt parallel",
+        ),
+        (velocities_from_positions, "q q_out inv_mass dt qd_out"),
+    )
 
     def __init__(self, model, *, stretch_iterations: int = XPBD_STRETCH_ITERATIONS, layout: str = "auto"):
         """layout: "auto" (the grid stencil for a grid cloth, else blocks), "stencil" or "blocks"
