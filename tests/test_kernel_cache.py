@@ -174,3 +174,17 @@ def test_compile_stages_name_the_substep_kernels_parameters():
             given = params.split()
             assert set(given) <= names, (solver.name, stage.py_func.__name__)
             assert len(given) == len(inspect.signature(stage.py_func).parameters), stage.py_func.__name__
+
+
+def test_no_helper_process_where_it_would_not_pay_or_could_not_run(monkeypatch):
+    """One core, or an executable that is not a Python interpreter (Python embedded in another
+    program): no helper is started, and the kernel's own compile does all the work."""
+    real = sys.executable
+    monkeypatch.setattr(sys, "executable", "/opt/blender/blender")
+    assert kernel_cache._start_helper([]) is None
+    monkeypatch.setattr(sys, "executable", real)
+    if hasattr(os, "sched_getaffinity"):
+        monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0})
+    else:
+        monkeypatch.setattr(os, "cpu_count", lambda: 1)
+    assert kernel_cache._start_helper([]) is None

@@ -153,7 +153,14 @@ def compile_kernel(kernel, types, args, helper=(), own=()) -> None:
 def _start_helper(jobs) -> subprocess.Popen | None:
     """A Python process that imports this clothsim, from where it was imported here, with the same
     cache directory and compiles the jobs ((module, name, argument types) each) into the cache
-    (`_compile_jobs`); None when it cannot be started (then kernel's compile does it all)."""
+    (`_compile_jobs`); None when it cannot be started (then kernel's compile does it all), and
+    where it would not pay or sys.executable may not be a Python interpreter: with one core, in a
+    frozen application, or in a program that embeds Python (a 3D application, whose executable
+    would start another instance of itself)."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    python = Path(sys.executable).name.lower().startswith("python")
+    if cores < 2 or getattr(sys, "frozen", False) or not python:
+        return None
     root = str(Path(__file__).resolve().parent.parent)
     code = f"import sys; sys.path.insert(0, {root!r}); import clothsim.kernel_cache as k; k._compile_jobs()"
     env = dict(os.environ, NUMBA_CACHE_DIR=str(numba.config.CACHE_DIR))
