@@ -218,7 +218,10 @@ SUBSTEP_STAGES = (
     (prevent_self_crossing, "q q_out inv_mass touched self_collision"),
 )
 """The other stages that both solvers' substep kernels call with the same parameters, as
-SELF_CONTACT_STAGE: compiled in this process while the helper compiles self-contact."""
+SELF_CONTACT_STAGE: compiled in this process while the helper compiles self-contact, after each
+solver's own stages (`Solver.compile_stages`). The failsafe last: it calls the pair lists'
+upkeep (`clothsim.self_collision._ensure_lists`, 79 s of self-contact's 98), which by then the
+helper has compiled furthest, so that less of it is compiled twice."""
 
 
 @njit(cache=True, parallel=True)

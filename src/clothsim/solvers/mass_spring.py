@@ -540,7 +540,7 @@ class MassSpringSolver(Solver):
 
     name = "mass-spring"
 
-    compile_stages = SUBSTEP_STAGES + (
+    compile_stages = (
         (
             stencil_forces_and_predict,
             "q qd inv_mass gravity normals drag dt stencil_offsets stencil_rest "
@@ -552,7 +552,7 @@ class MassSpringSolver(Solver):
             "adjacency_stiffness adjacency_damping accel",
         ),
         (integrate_and_predict, "q qd accel inv_mass normals drag dt q_out qd_out"),
-    )
+    ) + SUBSTEP_STAGES
 
     def __init__(self, model, *, layout: str = "auto"):
         """layout: "auto" (the grid stencil for a grid cloth, else adjacency lists), "stencil" or

@@ -898,7 +898,7 @@ class XPBDSolver(Solver):
 
     name = "xpbd"
 
-    compile_stages = SUBSTEP_STAGES + (
+    compile_stages = (
         (integrate_and_predict, "q qd gravity inv_mass normals drag dt q_out qd_out"),
         (
             solve_distance_stencil,
@@ -917,7 +917,7 @@ class XPBDSolver(Solver):
             "bend_block_colors dt parallel",
         ),
         (velocities_from_positions, "q q_out inv_mass dt qd_out"),
-    )
+    ) + SUBSTEP_STAGES
 
     def __init__(self, model, *, stretch_iterations: int = XPBD_STRETCH_ITERATIONS, layout: str = "auto"):
         """layout: "auto" (the grid stencil for a grid cloth, else blocks), "stencil" or "blocks"
