@@ -220,7 +220,11 @@ and the pile 1.005 (`compare_builds.py`, two threads): too little of a refresh i
 1024 (where a rebuild of the lecture at 128 x 128 costs about as much as refreshing 2000
 vertices) took its frames 2-40 18.9 s against 17.1-19.0 (344 rebuilds against 373, ten times the
 vertices refreshed): at rest there about 4000 of the 16 thousand vertices move 0.2 mm or more a
-substep, and refreshing them one at a time costs what the rebuilds cost."""
+substep, and refreshing them one at a time costs what the rebuilds cost. Nor would a partial
+rebuild pay there (a new grid, but only the pairs of the vertices out of their skins, or beyond
+half of them, searched anew): at each rebuild over frames 26-30 a median 4150 of the 16.4
+thousand vertices were out of their skins (of 0.71 mm at their median, with deviations of
+0.89 mm), and 7830 beyond half of them."""
 
 REFRESH_MOVED_FRACTION = 0.25
 """The lists are rebuilt, not refreshed, when a refresh would leave more than this fraction of the
@@ -1241,7 +1245,15 @@ def _build_lists(sc):
 
     Measured on saved states of the lecture at 64 x 64 (against the grid testing the neighbours'
     item pairs itself, alternated in one process, the same pairs listed): a rebuild 0.86-0.88 of
-    the time on one thread and 0.91 on two at frame 30, 0.92-0.93 and 0.93-0.96 at frame 12."""
+    the time on one thread and 0.91 on two at frame 30, 0.92-0.93 and 0.93-0.96 at frame 12.
+
+    A second level of lists, the triangle pairs within a longer far skin found by the grid, from
+    which most rebuilds would list their pairs without the grid (its fill, bucket setup and scan,
+    half of a serial search at 128 x 128), does not pay either: emulated on the build positions
+    and half-skins of the rebuilds of the lecture (frames 26-30 at 128 x 128, 9-20 at 64 x 64),
+    with far half-skins 0.5-3 mm longer every rebuild would have needed a new far level too, for
+    the vertices swinging 0.3 mm a substep against the mean (4 mm: 37 of 50 at 128 x 128, while
+    the far level held 539 thousand triangle pairs after the axis test against 12 thousand)."""
     qb = sc.build_q
     edges = sc.edge_indices
     counts = sc.counts
@@ -2567,7 +2579,10 @@ def skin_floor(rest_q: np.ndarray, tri_indices: np.ndarray, thickness: float) ->
     against 26.4-31.6 ms per substep (noise; rebuilds 245 -> 433). Where no skin keeps the reach
     short of the gap, a short one only rebuilds more often: the pile's first 0.4 s at 256 x 256 (gap
     2.8 mm), 269 ms per substep with a quarter of the thickness against 242 with 1.0 (rebuilds
-    182 -> 313).
+    182 -> 313). At 128 x 128 a longer floor does not even rebuild less: with a 2 mm half-skin
+    over frames 26-30 (`benchmarks/profile_substep.py`) the lists were still rebuilt in 48 of 150
+    substeps (50 with the floor), each time for 65-247 fast vertices out of their grown skins,
+    while the activation took 3.4 ms and the failsafe 2.5 ms a substep (0.32 and 0.33 ms).
     """
     fine = 0.5 * SKIN_FINE_FACTOR * thickness
     if len(tri_indices) == 0:

@@ -98,7 +98,11 @@ __all__ = [
 XPBD_SUBSTEP_RATE = 900.0
 """Default substeps per simulated second [1/s] (30 per frame at 30 fps): with the default sweeps
 every preset at 64x64 keeps its stretch on the lecture's scene within a few per cent (99th
-percentile 3.4-3.9 %, maximum 6.8-7.5 % after 2 s; see the module docstring)."""
+percentile 3.4-3.9 %, maximum 6.8-7.5 % after 2 s; see the module docstring). Fewer substeps
+with more sweeps save little there, since self-collision's work follows the cloth's motion more
+than the substeps: the lecture at 64 x 64, frames 2-60, alternated in one process, 24 substeps
+a frame and three sweeps took 0.965 of the time of 30 and two (strain 3.6 %, 6.2 % against
+3.5 %, 7.1 %), 24 and two 0.898 (4.4 %, 8.4 %); 20 and four, one run each, 1.06 (3.4 %, 8.1 %)."""
 
 XPBD_STRETCH_ITERATIONS = 2
 """Gauss-Seidel sweeps over the stretch and shear constraints per substep (bending gets one)."""
