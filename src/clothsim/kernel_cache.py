@@ -112,18 +112,13 @@ def compile_kernel(kernel, types, args, helper=(), own=()) -> None:
     every stage compiled. A stage whose types differ from those of kernel's call is compiled
     again there, so the split can make a first compile slower than one in one process, never
     wrong. Without a marker path, or once marked, kernel.compile(types) alone, which loads the
-    cache.
-    A first compile logs a message at INFO level (logger `clothsim.kernel_cache`), which the
-    command line prints.
+    cache. A first compile logs a notice at INFO level (logger `clothsim.kernel_cache`), which
+    the command line prints.
     """
     marker = compiled_marker(kernel, types)
     if marker is None or marker.exists() or not helper:
         kernel.compile(types)
     else:
-        _log.info(
-            "compiling the kernels into the cache, in two processes: the first run after installing or "
-            "changing clothsim takes a few minutes, later runs load them"
-        )
         names = list(inspect.signature(kernel.py_func).parameters)
 
         def stage_types(stage):
@@ -132,6 +127,11 @@ def compile_kernel(kernel, types, args, helper=(), own=()) -> None:
 
         jobs = [(fn.py_func.__module__, fn.py_func.__qualname__, stage_types((fn, p))) for fn, p in helper]
         child = _start_helper(jobs)
+        _log.info(
+            "compiling the kernels into the cache%s: the first run after installing or changing "
+            "clothsim takes a few minutes, later runs load them",
+            "" if child is None else ", in two processes",
+        )
         try:
             for stage in own:
                 stage[0].compile(stage_types(stage))

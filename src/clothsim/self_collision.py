@@ -1253,7 +1253,8 @@ def _build_lists(sc):
     and half-skins of the rebuilds of the lecture (frames 26-30 at 128 x 128, 9-20 at 64 x 64),
     with far half-skins 0.5-3 mm longer every rebuild would have needed a new far level too, for
     the vertices swinging 0.3 mm a substep against the mean (4 mm: 37 of 50 at 128 x 128, while
-    the far level held 539 thousand triangle pairs after the axis test against 12 thousand)."""
+    the far level held 539 thousand triangle pairs after the axis test against 12 thousand; at
+    64 x 64, 84 of 87 rebuilds at any of those lengths up to 6 mm)."""
     qb = sc.build_q
     edges = sc.edge_indices
     counts = sc.counts
@@ -2581,7 +2582,7 @@ def skin_floor(rest_q: np.ndarray, tri_indices: np.ndarray, thickness: float) ->
     2.8 mm), 269 ms per substep with a quarter of the thickness against 242 with 1.0 (rebuilds
     182 -> 313). At 128 x 128 a longer floor does not even rebuild less: with a 2 mm half-skin
     over frames 26-30 (`benchmarks/profile_substep.py`) the lists were still rebuilt in 48 of 150
-    substeps (50 with the floor), each time for 65-247 fast vertices out of their grown skins,
+    substeps (50 with the default floor), each time for 65-247 fast vertices out of their grown skins,
     while the activation took 3.4 ms and the failsafe 2.5 ms a substep (0.32 and 0.33 ms).
     """
     fine = 0.5 * SKIN_FINE_FACTOR * thickness

@@ -36,9 +36,11 @@ class Solver:
     name = "solver"
 
     compile_stages = ()
-    """The stages that the substep kernel calls, as `clothsim.solvers.common.SELF_CONTACT_STAGE`,
-    but for self-contact: a first compile compiles them in this process while a helper process
-    compiles self-contact (`clothsim.kernel_cache.compile_kernel`)."""
+    """The stages that the substep kernel calls, but for self-contact, each as (stage, the names
+    of the substep kernel's parameters it is passed, separated by spaces), like
+    `clothsim.solvers.common.SELF_CONTACT_STAGE`: a first compile compiles them in this process,
+    in this order, while a helper process compiles self-contact
+    (`clothsim.kernel_cache.compile_kernel`)."""
 
     def __init__(self, model):
         # Scratch buffers, allocated once: nothing is allocated on the hot path.
