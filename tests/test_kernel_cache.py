@@ -116,9 +116,12 @@ handler.emit = lambda record: notices.append(record.getMessage())
 logging.getLogger("clothsim").addHandler(handler)
 logging.getLogger("clothsim").setLevel(logging.INFO)
 from clothsim.solvers import common
-if sys.argv[1] == "warm":  # a warm start must not start a helper
-    def refuse(jobs):
+start_helper = kernel_cache._start_helper
+def refuse(jobs):  # a warm start, and a stage compiled before, need no helper
+    if jobs:
         raise AssertionError("helper started")
+    return start_helper(jobs)
+if sys.argv[1] != "cold":
     kernel_cache._start_helper = refuse
 q = np.array([[0, 0, 0], [1, 0, 0], [1, 0, 1], [0, 0, 1]], np.float32)
 tris = np.array([[0, 2, 1], [0, 3, 2]], np.int32)
@@ -126,6 +129,8 @@ normals = np.zeros_like(q)
 args = (q, tris, normals)
 kernel = common.vertex_normals
 types = tuple(kernel.typeof_pyval(a) for a in args)
+if sys.argv[1] == "new kernel":  # another version of the kernel, whose stage was compiled before
+    kernel_cache.compiled_marker(kernel, types).unlink()
 stage = (common.scatter_vertex_normals, "q tri_indices normals")
 kernel_cache.compile_kernel(kernel, types, args, (stage,), ())
 kernel.overloads[types].entry_point(*args)
@@ -154,7 +159,8 @@ def test_a_first_compile_leaves_a_stage_to_a_helper_process(tmp_path):
     compile of the kernel loads it (a cache hit, no miss) and marks the kernel compiled; the
     kernel computes what it should (unit normals of a flat square, +y). A second start finds the
     marker, starts no helper and loads the kernel itself from the cache. Only the first compile
-    logs its notice (which the command line prints)."""
+    logs its notice (which the command line prints). A version of the kernel without a marker
+    whose stage has one (compiled before for the same types) starts no helper either."""
     cold = _first_compile(tmp_path / "cache", "cold")
     assert cold["stage_hits"] == 1 and cold["stage_misses"] == 0 and cold["marked"]
     assert len(cold["notices"]) == 1 and "compiling the kernels" in cold["notices"][0]
@@ -163,6 +169,11 @@ def test_a_first_compile_leaves_a_stage_to_a_helper_process(tmp_path):
     assert warm["kernel_hits"] == 1 and warm["stage_misses"] == 0 and warm["marked"]
     assert warm["notices"] == []
     assert warm["normals"] == cold["normals"]
+    # A kernel not marked, whose stage is: no helper; a notice without "two processes".
+    new = _first_compile(tmp_path / "cache", "new kernel")
+    assert new["stage_misses"] == 0 and new["marked"] and new["normals"] == cold["normals"]
+    assert len(new["notices"]) == 1 and "two processes" not in new["notices"][0]
+    assert "two processes" in cold["notices"][0]
 
 
 def test_compile_stages_name_the_substep_kernels_parameters():

@@ -109,11 +109,12 @@ def compile_kernel(kernel, types, args, helper=(), own=()) -> None:
     kernel that it passes them, separated by spaces), for a first compile (no marker,
     `compiled_marker`): the helper stages are compiled into the cache by another Python process
     (`_compile_jobs`), the own ones here, at the same time; then kernel, whose compile finds
-    every stage compiled. A stage whose types differ from those of kernel's call is compiled
-    again there, so the split can make a first compile slower than one in one process, never
-    wrong. Without a marker path, or once marked, kernel.compile(types) alone, which loads the
-    cache. A first compile logs a notice at INFO level (logger `clothsim.kernel_cache`), which
-    the command line prints.
+    every stage compiled. The helper stages are marked too: one compiled before for the same
+    types (beside another version of kernel) needs no helper. A stage whose types differ from
+    those of kernel's call is compiled again there, so the split can make a first compile slower
+    than one in one process, never wrong. Without a marker path, or once marked,
+    kernel.compile(types) alone, which loads the cache. A first compile logs a notice at INFO
+    level (logger `clothsim.kernel_cache`), which the command line prints.
     """
     marker = compiled_marker(kernel, types)
     if marker is None or marker.exists() or not helper:
@@ -125,8 +126,11 @@ def compile_kernel(kernel, types, args, helper=(), own=()) -> None:
             fn, params = stage
             return tuple(fn.typeof_pyval(args[names.index(p)]) for p in params.split())
 
-        jobs = [(fn.py_func.__module__, fn.py_func.__qualname__, stage_types((fn, p))) for fn, p in helper]
-        child = _start_helper(jobs)
+        jobs = [(fn, stage_types((fn, p))) for fn, p in helper]
+        # Stages compiled before for these types (beside another version of kernel) are loaded,
+        # not compiled, by kernel's compile: no helper for them.
+        pending = [(fn, t) for fn, t in jobs if not compiled_marker(fn, t).exists()]
+        child = _start_helper([(fn.py_func.__module__, fn.py_func.__qualname__, t) for fn, t in pending])
         _log.info(
             "compiling the kernels into the cache%s: the first run after installing or changing "
             "clothsim takes a few minutes, later runs load them",
@@ -142,24 +146,31 @@ def compile_kernel(kernel, types, args, helper=(), own=()) -> None:
                 child.kill()
                 child.wait()
         kernel.compile(types)
+        for fn, t in jobs:
+            _mark(compiled_marker(fn, t))
     if marker is not None:
-        try:
-            marker.parent.mkdir(parents=True, exist_ok=True)
-            marker.touch()
-        except OSError:  # a read-only cache: the next start compiles in one process again
-            pass
+        _mark(marker)
+
+
+def _mark(marker: Path) -> None:
+    """Write a marker file (`compiled_marker`)."""
+    try:
+        marker.parent.mkdir(parents=True, exist_ok=True)
+        marker.touch()
+    except OSError:  # a read-only cache: the next start compiles in one process again
+        pass
 
 
 def _start_helper(jobs) -> subprocess.Popen | None:
     """A Python process that imports this clothsim, from where it was imported here, with the same
     cache directory and compiles the jobs ((module, name, argument types) each) into the cache
-    (`_compile_jobs`); None when it cannot be started (then kernel's compile does it all), and
-    where it would not pay or sys.executable may not be a Python interpreter: with one core, in a
-    frozen application, or in a program that embeds Python (a 3D application, whose executable
-    would start another instance of itself)."""
+    (`_compile_jobs`); None when there are none or it cannot be started (then kernel's compile
+    does it all), and where it would not pay or sys.executable may not be a Python interpreter:
+    with one core, in a frozen application, or in a program that embeds Python (a 3D
+    application, whose executable would start another instance of itself)."""
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
     python = Path(sys.executable).name.lower().startswith("python")
-    if cores < 2 or getattr(sys, "frozen", False) or not python:
+    if not jobs or cores < 2 or getattr(sys, "frozen", False) or not python:
         return None
     root = str(Path(__file__).resolve().parent.parent)
     code = f"import sys; sys.path.insert(0, {root!r}); import clothsim.kernel_cache as k; k._compile_jobs()"
