@@ -147,7 +147,9 @@ print(json.dumps({
 
 
 def _first_compile(cache: Path, mode: str) -> dict:
-    env = dict(os.environ, NUMBA_CACHE_DIR=str(cache))
+    # This clothsim, whichever is installed (the helper process imports the one its parent did).
+    path = os.pathsep.join([str(PACKAGE.parent)] + [p for p in [os.environ.get("PYTHONPATH")] if p])
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(cache), PYTHONPATH=path)
     done = subprocess.run(
         [sys.executable, "-c", _FIRST_COMPILE, mode], env=env, capture_output=True, text=True, check=True
     )
@@ -189,13 +191,18 @@ def test_compile_stages_name_the_substep_kernels_parameters():
 
 def test_no_helper_process_where_it_would_not_pay_or_could_not_run(monkeypatch):
     """One core, or an executable that is not a Python interpreter (Python embedded in another
-    program): no helper is started, and the kernel's own compile does all the work."""
+    program), or no job: no process is started, and the kernel's own compile does all the work."""
+    started = []
+    monkeypatch.setattr(subprocess, "Popen", lambda *args, **kwargs: started.append(args))
+    job = [("clothsim.solvers.common", "scatter_vertex_normals", ())]
     real = sys.executable
     monkeypatch.setattr(sys, "executable", "/opt/blender/blender")
-    assert kernel_cache._start_helper([]) is None
+    assert kernel_cache._start_helper(job) is None
     monkeypatch.setattr(sys, "executable", real)
+    assert kernel_cache._start_helper([]) is None
     if hasattr(os, "sched_getaffinity"):
         monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0})
     else:
         monkeypatch.setattr(os, "cpu_count", lambda: 1)
-    assert kernel_cache._start_helper([]) is None
+    assert kernel_cache._start_helper(job) is None
+    assert started == []

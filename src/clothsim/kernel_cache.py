@@ -110,11 +110,11 @@ def compile_kernel(kernel, types, args, helper=(), own=()) -> None:
     `compiled_marker`): the helper stages are compiled into the cache by another Python process
     (`_compile_jobs`), the own ones here, at the same time; then kernel, whose compile finds
     every stage compiled. The helper stages are marked too: one compiled before for the same
-    types (beside another version of kernel) needs no helper. A stage whose types differ from
-    those of kernel's call is compiled again there, so the split can make a first compile slower
-    than one in one process, never wrong. Without a marker path, or once marked,
-    kernel.compile(types) alone, which loads the cache. A first compile logs a notice at INFO
-    level (logger `clothsim.kernel_cache`), which the command line prints.
+    types (for another solver's kernel, or another version of this one) needs no helper. A stage
+    whose types differ from those of kernel's call is compiled again there, so the split can
+    make a first compile slower than one in one process, never wrong. Without a marker path, or
+    once marked, kernel.compile(types) alone, which loads the cache. A first compile logs a
+    notice at INFO level (logger `clothsim.kernel_cache`), which the command line prints.
     """
     marker = compiled_marker(kernel, types)
     if marker is None or marker.exists() or not helper:
@@ -127,8 +127,8 @@ def compile_kernel(kernel, types, args, helper=(), own=()) -> None:
             return tuple(fn.typeof_pyval(args[names.index(p)]) for p in params.split())
 
         jobs = [(fn, stage_types((fn, p))) for fn, p in helper]
-        # Stages compiled before for these types (beside another version of kernel) are loaded,
-        # not compiled, by kernel's compile: no helper for them.
+        # Stages compiled before for these types (for another kernel, or another version of this
+        # one) are loaded, not compiled, by kernel's compile: no helper for them.
         pending = [(fn, t) for fn, t in jobs if not compiled_marker(fn, t).exists()]
         child = _start_helper([(fn.py_func.__module__, fn.py_func.__qualname__, t) for fn, t in pending])
         _log.info(
