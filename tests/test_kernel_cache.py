@@ -206,3 +206,37 @@ def test_no_helper_process_where_it_would_not_pay_or_could_not_run(monkeypatch):
         monkeypatch.setattr(os, "cpu_count", lambda: 1)
     assert kernel_cache._start_helper(job) is None
     assert started == []
+
+
+def test_ctrl_c_during_a_compile_raises_keyboard_interrupt(monkeypatch):
+    """Numba compiles partly in callbacks from LLVM, which swallow a KeyboardInterrupt (reporting
+    it to sys.unraisablehook) and then fail with an error of their own: a stand-in kernel does
+    the same. compile_kernel raises KeyboardInterrupt in its place, so the command line stops as
+    for any interrupted run (exit status 130), and prints no report; the SIGINT handler and the
+    hook are restored afterwards."""
+    import signal
+    import types as pytypes
+
+    reports = []
+    monkeypatch.setattr(sys, "unraisablehook", reports.append)
+
+    class Interrupted:
+        py_func = test_ctrl_c_during_a_compile_raises_keyboard_interrupt
+
+        def compile(self, types):
+            try:
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(1.0)  # the handler runs here
+            except KeyboardInterrupt:
+                sys.unraisablehook(pytypes.SimpleNamespace(exc_type=KeyboardInterrupt))
+            raise RuntimeError("no compiled object yet")
+
+    handler = signal.getsignal(signal.SIGINT)
+    try:
+        kernel_cache.compile_kernel(Interrupted(), ("stand-in",), ())
+    except KeyboardInterrupt:
+        pass
+    else:
+        raise AssertionError("no KeyboardInterrupt")
+    assert reports == []
+    assert signal.getsignal(signal.SIGINT) is handler and sys.unraisablehook == reports.append

@@ -40,8 +40,11 @@ import logging
 import os
 import pickle
 import shutil
+import signal
 import subprocess
 import sys
+import threading
+from contextlib import contextmanager
 from pathlib import Path
 
 import numba
@@ -114,8 +117,60 @@ def compile_kernel(kernel, types, args, helper=(), own=()) -> None:
     whose types differ from those of kernel's call is compiled again there, so the split can
     make a first compile slower than one in one process, never wrong. Without a marker path, or
     once marked, kernel.compile(types) alone, which loads the cache. A first compile logs a
-    notice at INFO level (logger `clothsim.kernel_cache`), which the command line prints.
+    notice at INFO level (logger `clothsim.kernel_cache`), which the command line prints. Ctrl-C
+    during a compile raises KeyboardInterrupt (`_interrupts_noticed`).
     """
+    with _interrupts_noticed() as interrupted:
+        try:
+            _compile(kernel, types, args, helper, own)
+        except Exception:
+            if interrupted:  # Ctrl-C: Numba's compile turns it into another error
+                raise KeyboardInterrupt from None
+            raise
+
+
+@contextmanager
+def _interrupts_noticed():
+    """A list that gets an entry when SIGINT (Ctrl-C) arrives within the block, which the
+    signal's handler of before then handles as usual (the default raises KeyboardInterrupt).
+    Numba compiles partly in callbacks from LLVM, which swallow the KeyboardInterrupt, and then
+    fails with an error of its own ("no compiled object yet"); `compile_kernel` raises the
+    KeyboardInterrupt again in its place, so that an interrupted first compile stops like any
+    interrupted run, and the callbacks' reports of it (`sys.unraisablehook`) are not printed.
+    Signal handlers can only be set in the main thread: elsewhere nothing is noticed."""
+    noticed = []
+    if threading.current_thread() is not threading.main_thread():
+        yield noticed
+        return
+    before = signal.getsignal(signal.SIGINT)
+    if before == signal.SIG_IGN or before is None:
+        yield noticed
+        return
+
+    def handler(signum, frame):
+        noticed.append(signum)
+        if callable(before):
+            before(signum, frame)
+        else:
+            raise KeyboardInterrupt
+
+    unraisable = sys.unraisablehook
+
+    def quiet_interrupt(info):  # the callbacks' report of the KeyboardInterrupt they swallowed
+        if not (noticed and issubclass(info.exc_type, KeyboardInterrupt)):
+            unraisable(info)
+
+    signal.signal(signal.SIGINT, handler)
+    sys.unraisablehook = quiet_interrupt
+    try:
+        yield noticed
+    finally:
+        signal.signal(signal.SIGINT, before)
+        sys.unraisablehook = unraisable
+
+
+def _compile(kernel, types, args, helper, own) -> None:
+    """The work of `compile_kernel`."""
     marker = compiled_marker(kernel, types)
     if marker is None or marker.exists() or not helper:
         kernel.compile(types)
