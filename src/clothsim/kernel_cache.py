@@ -177,14 +177,14 @@ def _compile(kernel, types, args, helper, own) -> None:
     else:
         names = list(inspect.signature(kernel.py_func).parameters)
 
-        def stage_types(stage):
-            fn, params = stage
+        def stage_types(fn, params):
             return tuple(fn.typeof_pyval(args[names.index(p)]) for p in params.split())
 
-        jobs = [(fn, stage_types((fn, p))) for fn, p in helper]
+        jobs = [(fn, stage_types(fn, params)) for fn, params in helper]
+        stage_markers = [compiled_marker(fn, t) for fn, t in jobs]
         # Stages compiled before for these types (for another kernel, or another version of this
         # one) are loaded, not compiled, by kernel's compile: no helper for them.
-        pending = [(fn, t) for fn, t in jobs if not compiled_marker(fn, t).exists()]
+        pending = [(fn, t) for (fn, t), m in zip(jobs, stage_markers, strict=True) if not m.exists()]
         child = _start_helper([(fn.py_func.__module__, fn.py_func.__qualname__, t) for fn, t in pending])
         _log.info(
             "compiling the kernels into the cache%s: the first run after installing or changing "
@@ -192,8 +192,8 @@ def _compile(kernel, types, args, helper, own) -> None:
             "" if child is None else ", in two processes",
         )
         try:
-            for stage in own:
-                stage[0].compile(stage_types(stage))
+            for fn, params in own:
+                fn.compile(stage_types(fn, params))
             if child is not None:
                 child.wait()
         finally:
@@ -201,8 +201,8 @@ def _compile(kernel, types, args, helper, own) -> None:
                 child.kill()
                 child.wait()
         kernel.compile(types)
-        for fn, t in jobs:
-            _mark(compiled_marker(fn, t))
+        for m in stage_markers:
+            _mark(m)
     if marker is not None:
         _mark(marker)
 
