@@ -2582,8 +2582,8 @@ def skin_floor(rest_q: np.ndarray, tri_indices: np.ndarray, thickness: float) ->
     2.8 mm), 269 ms per substep with a quarter of the thickness against 242 with 1.0 (rebuilds
     182 -> 313). At 128 x 128 a longer floor does not even rebuild less: with a 2 mm half-skin
     over frames 26-30 (`benchmarks/profile_substep.py`) the lists were still rebuilt in 48 of 150
-    substeps (50 with the default floor), each time for 65-247 fast vertices out of their grown skins,
-    while the activation took 3.4 ms and the failsafe 2.5 ms a substep (0.32 and 0.33 ms).
+    substeps (50 with the default floor), each time for 65-247 fast vertices out of their grown
+    skins, while the activation took 3.4 ms and the failsafe 2.5 ms a substep (0.32 and 0.33 ms).
     """
     fine = 0.5 * SKIN_FINE_FACTOR * thickness
     if len(tri_indices) == 0:
