@@ -1768,7 +1768,16 @@ def _search_refreshed(sc, n_v, n) -> bool:
 @njit(cache=True)
 def _ensure_lists(q_prev, q, sc) -> bool:
     """Make the pair lists valid for the path q_prev -> q and fill sc.deviation (see
-    `_update_lists`). Returns False when a buffer overflowed (the substep must be repeated)."""
+    `_update_lists`). Returns False when a buffer overflowed (the substep must be repeated).
+
+    Refreshing the lists for the predicted positions on one thread while the other runs the
+    constraint sweeps (a parallel loop of two tasks), so that this check of the final positions
+    mostly finds them valid, does not pay on two cores: the sweeps need both threads themselves.
+    Measured on the lecture at 64 x 64 at rest: the sweeps took 545 us on one thread and 350 on
+    two, and the two tasks together 580 us, against 350 us plus the refresh (240) one after the
+    other; the whole lecture took 1.026 of the time (`compare_builds.py`), and on one thread 1.135:
+    the predicted paths refreshed more vertices (3844 in 300 substeps, then 48 more for the final
+    paths, against 3425)."""
     if sc.state[_FORCE_REBUILD] == 0.0 and _within_skins(q_prev, q, sc):
         return True
     return _update_lists(q_prev, q, sc)
@@ -2080,7 +2089,12 @@ def _apply_pairs(q, q_prev, inv_mass, touched, sc, n_vt, n_all, friction_pass):
     _PLANE_MARGIN more, for the rounding of float32 positions): every point of the one side is
     then that far above every point of the other, so the vertex is above its triangle by more
     than the thickness wherever it projects into it, and the edges' closest points are farther
-    apart than it on the reference side."""
+    apart than it on the reference side.
+
+    A later pass that tests only the pairs with a vertex that a pass before it moved (exact: the
+    others are as the pass before left them, uncorrected) does not pay: on the lecture at 64 x 64
+    at rest the first pass corrected 73 of 2440 active pairs, but their vertices belong to 2170
+    of them (the active pairs crowd about the few vertices of the contacts)."""
     thickness = sc.thickness[0]
     clear = thickness * (1.0 + _PLANE_MARGIN)
     mu = sc.friction[0]
