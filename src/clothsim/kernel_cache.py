@@ -23,6 +23,19 @@ On the lecture's scene 10 of the 58 versions compiled were such duplicates, amon
 self-collision's largest kernels (`_search_refreshed`, 14-20 s to compile); see the README
 (Performance) for the cold start.
 
+Keep the call chains short. A compiled function that calls another links the callee's code into its
+own and optimises the whole again (Numba's `CodeLibrary.finalize`), so each level of a call chain
+compiles everything below it once more: a wrapper of a few lines above the self-collision pair
+lists' upkeep took 4-7 s of a first compile, most of it in LLVM. So the thin levels between the
+substep kernel and the large kernels are inlined into their callers (`inline="always"`:
+`clothsim.solvers.common.resolve_all_contacts`, and in `clothsim.self_collision` the upkeep's
+`_ensure_lists` and `_update_lists`, the refresh's search and the failsafe's passes), while the
+large ones stay functions of their own, compiled and cached once. Measured on an empty cache (each
+pair of compiles at the same time, or one after the other): self-contact's stage 103.9 -> 94.0 s to
+compile in one process, the failsafe's 109.8 -> 90.9 s, the substep kernel itself 20.0 -> 11.7 s
+once its stages were compiled, and the lecture's first frame 126.6 -> 107.4 s (two processes, one
+after the other; 104.2 s in a second run); the simulation is bitwise the same.
+
 A first compile on an empty cache takes minutes, each kernel on one core, and half of it goes to
 one stage of the substep, self-contact (`compile_kernel`). So a solver's substep kernel is
 compiled in two processes there: a helper process compiles that stage into the cache while this

@@ -1595,7 +1595,7 @@ def _overlapping(lo, hi, k, boxes, count, hit) -> int:
     return n
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _search_refreshed(sc, n_v, n) -> bool:
     """The search of `_refresh_lists` for its items sc.refresh_items[:n] (flagged _REFRESHED), the
     vertices first (n_v of them): drop the listed pairs that hold one of them, then list them anew,
@@ -1765,7 +1765,7 @@ def _search_refreshed(sc, n_v, n) -> bool:
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _ensure_lists(q_prev, q, sc) -> bool:
     """Make the pair lists valid for the path q_prev -> q and fill sc.deviation (see
     `_update_lists`). Returns False when a buffer overflowed (the substep must be repeated).
@@ -1783,7 +1783,7 @@ def _ensure_lists(q_prev, q, sc) -> bool:
     return _update_lists(q_prev, q, sc)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _update_lists(q_prev, q, sc) -> bool:
     """Make the pair lists valid for the path q_prev -> q, on which some vertex has moved more than
     its half-skin (relative to the mean motion) since the lists were built (sc.deviation filled),
@@ -2367,7 +2367,7 @@ def _first_unsafe(q_prev, q, g, n_vt, n, first) -> int:
     return found.min()
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _failsafe_passes(q_prev, q, inv_mass, touched, sc, stack, first) -> tuple[bool, int, bool]:
     """Passes first, first + 1, ... of the failsafe (at most FAILSAFE_MAX_PASSES): the first
     tests every listed pair that may come within the CCD gap on the paths q_prev -> q, each later

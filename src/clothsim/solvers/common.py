@@ -171,7 +171,7 @@ def integrate_and_predict(q, qd, accel, inv_mass, normals, drag, dt, q_out, qd_o
         q_out[i, 2] = q[i, 2] + dt_r * v2
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def resolve_all_contacts(
     colliders, q_prev, q, inv_mass, thickness, contact_particle, contact_collider, contact_count, touched, sc
 ):
@@ -220,8 +220,9 @@ SUBSTEP_STAGES = (
 """The other stages that both solvers' substep kernels call with the same parameters, as
 SELF_CONTACT_STAGE: compiled in this process while the helper compiles self-contact, after each
 solver's own stages (`Solver.compile_stages`). The failsafe last: it calls the pair lists'
-upkeep (`clothsim.self_collision._ensure_lists`, 79 s of self-contact's 98), which by then the
-helper has compiled furthest, so that less of it is compiled twice."""
+upkeep (the refresh and the rebuild, `clothsim.self_collision._refresh_lists` and
+`_build_lists`, 64 s of self-contact's 94 on an empty cache), which by then the helper has
+compiled furthest, so that less of it is compiled twice."""
 
 
 @njit(cache=True, parallel=True)
