@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -107,6 +108,19 @@ def test_cli_run_writes_a_result_and_a_summary(tmp_path):
     assert "6 frames" in proc.stdout and "real time" in proc.stdout and str(tmp_path / "r") in proc.stdout
     result = load_result(tmp_path / "r")
     assert result.frame_count == 7 and result.positions.shape[1] == 256
+
+
+def test_a_folder_named_like_a_bundled_scene_does_not_hide_it(tmp_path, monkeypatch):
+    """`clothsim run sphere --out sphere` leaves a folder named sphere; `run sphere` there must
+    still mean the bundled scene, while a file of that name is the scene it names."""
+    from clothsim.cli import _resolve_scene_argument, bundled_scene_path
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "sphere").mkdir()
+    assert _resolve_scene_argument("sphere") == bundled_scene_path("sphere")
+    (tmp_path / "hanging").write_text("[simulation]\n", encoding="utf-8")
+    assert _resolve_scene_argument("hanging") == Path("hanging")
+    assert _resolve_scene_argument("mine.toml") == Path("mine.toml")  # not found: load_scene says so
 
 
 def test_summary_says_when_the_first_frame_compiled_the_kernels():

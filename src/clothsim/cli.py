@@ -57,8 +57,12 @@ def bundled_scene_path(name: str) -> Path:
 
 
 def _resolve_scene_argument(arg: str) -> Path:
+    """The scene file that `run`'s argument names: a file of that name, a path (a .toml name, or
+    one with a folder in it), else the bundled scene of that name. A folder of the name does not
+    hide the bundled scene: `clothsim run sphere --out sphere` makes one, and a later `clothsim
+    run sphere` there still runs the bundled scene."""
     path = Path(arg)
-    if path.exists() or path.suffix == ".toml" or "/" in arg:
+    if path.is_file() or path.suffix == ".toml" or "/" in arg:
         return path
     if arg in bundled_scene_names():
         return bundled_scene_path(arg)
