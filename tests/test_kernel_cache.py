@@ -17,7 +17,7 @@ import numpy as np
 
 import clothsim
 from clothsim import kernel_cache
-from clothsim.solvers.common import SELF_CONTACT_STAGE
+from clothsim.solvers.common import HELPER_STAGES, LIST_REFRESH_STAGE
 from clothsim.solvers.mass_spring import MassSpringSolver, mass_spring_substep
 from clothsim.solvers.xpbd import XPBDSolver, xpbd_substep
 
@@ -183,7 +183,7 @@ def test_compile_stages_name_the_substep_kernels_parameters():
     of its substep kernel's parameters, one for each parameter of the stage."""
     for solver, kernel in ((XPBDSolver, xpbd_substep), (MassSpringSolver, mass_spring_substep)):
         names = set(inspect.signature(kernel.py_func).parameters)
-        for stage, params in (SELF_CONTACT_STAGE, *solver.compile_stages):
+        for stage, params in (*HELPER_STAGES, LIST_REFRESH_STAGE, *solver.compile_stages):
             given = params.split()
             assert set(given) <= names, (solver.name, stage.py_func.__name__)
             assert len(given) == len(inspect.signature(stage.py_func).parameters), stage.py_func.__name__

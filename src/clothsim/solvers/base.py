@@ -9,7 +9,7 @@ import numpy as np
 
 from clothsim import kernel_cache
 from clothsim.self_collision import SelfCollision
-from clothsim.solvers.common import SELF_CONTACT_STAGE, normal_gather
+from clothsim.solvers.common import HELPER_STAGES, LIST_REFRESH_STAGE, normal_gather
 from clothsim.solvers.launch import LaunchChooser
 
 __all__ = ["Solver"]
@@ -36,11 +36,11 @@ class Solver:
     name = "solver"
 
     compile_stages = ()
-    """The stages that the substep kernel calls, but for self-contact, each as (stage, the names
-    of the substep kernel's parameters it is passed, separated by spaces), like
-    `clothsim.solvers.common.SELF_CONTACT_STAGE`: a first compile compiles them in this process,
-    in this order, while a helper process compiles self-contact
-    (`clothsim.kernel_cache.compile_kernel`)."""
+    """The stages that the substep kernel calls, but for those of
+    `clothsim.solvers.common.HELPER_STAGES`, each as (stage, the names of the substep kernel's
+    parameters it is passed, separated by spaces): a first compile compiles them in this process,
+    in this order after the pair lists' refresh (`clothsim.solvers.common.LIST_REFRESH_STAGE`),
+    while a helper process compiles the others (`clothsim.kernel_cache.compile_kernel`)."""
 
     def __init__(self, model):
         # Scratch buffers, allocated once: nothing is allocated on the hot path.
@@ -108,7 +108,8 @@ class Solver:
         ):
             types = tuple(kernel.typeof_pyval(a) for a in args)
             if types not in kernel.overloads:
-                kernel_cache.compile_kernel(kernel, types, args, (SELF_CONTACT_STAGE,), self.compile_stages)
+                own = (LIST_REFRESH_STAGE, *self.compile_stages)
+                kernel_cache.compile_kernel(kernel, types, args, HELPER_STAGES, own)
             self._entry = kernel.overloads[types].entry_point
             self._entry_key = (tuples, arrays)  # holds the tuples: `is` cannot match a new one
         self._entry(*args)

@@ -10,7 +10,7 @@ from numba import njit, prange
 
 from clothsim.constraints import EPSILON_LENGTH
 from clothsim.contact import detect_contacts, resolve_contacts
-from clothsim.self_collision import prevent_self_crossing, solve_self_contacts
+from clothsim.self_collision import _build_lists, _refresh_lists, prevent_self_crossing, solve_self_contacts
 
 __all__ = [
     "accumulate_vertex_normals",
@@ -21,7 +21,8 @@ __all__ = [
     "integrate_and_predict",
     "velocities_from_positions",
     "resolve_all_contacts",
-    "SELF_CONTACT_STAGE",
+    "HELPER_STAGES",
+    "LIST_REFRESH_STAGE",
     "SUBSTEP_STAGES",
     "drag_normal_velocity",
     "FUSED_MULTIPLY_ADD",
@@ -199,18 +200,35 @@ def resolve_all_contacts(
         prevent_self_crossing(q_prev, q, inv_mass, touched, sc)
 
 
-SELF_CONTACT_STAGE = (solve_self_contacts, "q q_out inv_mass touched self_collision")
-"""The self-contact stage as both solvers' substep kernels call it (through `resolve_all_contacts`):
-the stage and the names of the kernel's parameters it is passed. Half of a first compile on an
-empty cache (98 of 200 s for the lecture's scene), which a helper process compiles while this one
-compiles the others (`clothsim.kernel_cache.compile_kernel`)."""
-
-SUBSTEP_STAGES = (
-    (accumulate_vertex_normals, "q tri_indices normals normal_starts normal_incident tri_normals"),
+HELPER_STAGES = (
+    (_build_lists, "self_collision"),
     (
         detect_contacts,
         "colliders q q_out thickness contact_particle contact_collider contact_count",
     ),
+    (solve_self_contacts, "q q_out inv_mass touched self_collision"),
+)
+"""The stages of both solvers' substep kernels that a first compile on an empty cache leaves to
+its helper process (`clothsim.kernel_cache.compile_kernel`), in this order, each as (stage, the
+names of the kernel's parameters it is passed): the pair lists' rebuild
+(`clothsim.self_collision._build_lists`, about 40 s), collider detection (10 s) and self-contact
+(`solve_self_contacts`, 94 s on its own, 60 of them the rebuild and the lists' refresh).
+Self-contact there and the failsafe here both call the rebuild and the refresh, so each process
+compiles one of the two first (this one the refresh, `LIST_REFRESH_STAGE`), and the stage that
+calls both then loads the other from the cache instead of compiling it again. The lecture's first
+frame with an empty cache, in three rounds one after the other: 95.9, 100.9 and 90.6 s (in the
+last the helper was done at 69 s, this process at 80 s), against 98.8, 118.1 and 113.1 s with
+self-contact alone in the helper (the rebuild then compiled in both processes), 105.6 and 107.0 s
+with detection left here, and 98.9, 90.9 and 98.2 s with collider response moved to the helper
+instead of detection (the helper then last)."""
+
+LIST_REFRESH_STAGE = (_refresh_lists, "q q_out self_collision")
+"""The pair lists' refresh (`clothsim.self_collision._refresh_lists`, 19-25 s of a first
+compile) as both solvers' stages call it: this process compiles it first, ahead of each solver's
+own stages, so that the helper's self-contact finds it in the cache (see HELPER_STAGES)."""
+
+SUBSTEP_STAGES = (
+    (accumulate_vertex_normals, "q tri_indices normals normal_starts normal_incident tri_normals"),
     (
         resolve_contacts,
         "colliders q q_out inv_mass thickness contact_particle contact_collider contact_count touched",
@@ -218,11 +236,9 @@ SUBSTEP_STAGES = (
     (prevent_self_crossing, "q q_out inv_mass touched self_collision"),
 )
 """The other stages that both solvers' substep kernels call with the same parameters, as
-SELF_CONTACT_STAGE: compiled in this process while the helper compiles self-contact, after each
-solver's own stages (`Solver.compile_stages`). The failsafe last: it calls the pair lists'
-upkeep (the refresh and the rebuild, `clothsim.self_collision._refresh_lists` and
-`_build_lists`, 64 s of self-contact's 94 on an empty cache), which by then the helper has
-compiled furthest, so that less of it is compiled twice."""
+HELPER_STAGES: compiled in this process, after each solver's own stages
+(`Solver.compile_stages`). The failsafe last: it calls the pair lists' rebuild, which the helper
+compiles first."""
 
 
 @njit(cache=True, parallel=True)
