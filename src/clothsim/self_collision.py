@@ -121,7 +121,9 @@ __all__ = [
 ]
 
 SELF_CONTACT_ITERATIONS = 2
-"""Gauss-Seidel passes over the self-contact pairs per substep."""
+"""Gauss-Seidel passes over the self-contact pairs per substep (before the friction pass). One
+pass saves no time: the lecture at 64 x 64 took 1.049 of the time with one (`compare_builds.py`,
+frames 2-60, two threads; 132 list rebuilds against 129)."""
 
 SKIN_MIN_FACTOR = 0.25
 """Smallest skin (twice the half-skin) of a vertex, in multiples of the thickness, where it keeps
