@@ -40,8 +40,9 @@ A first compile on an empty cache takes minutes, each kernel on one core, and ha
 one stage of the substep, self-contact (`compile_kernel`). So a solver's substep kernel is
 compiled in two processes there: a helper process compiles self-contact and a few other stages
 into the cache while this one compiles the rest (`clothsim.solvers.common.HELPER_STAGES`), and
-the substep kernel, compiled last, then loads them all from the cache. A marker file beside the cached kernels says that a substep kernel was compiled for
-these argument types before, so a warm start compiles nothing and starts no process.
+the substep kernel, compiled last, then loads them all from the cache. A marker file beside the
+cached kernels says that a substep kernel was compiled for these argument types before, so a
+warm start compiles nothing and starts no process.
 """
 
 from __future__ import annotations
