@@ -10,6 +10,7 @@ import shutil
 import subprocess
 import sys
 import time
+import types
 from pathlib import Path
 
 import numba
@@ -176,6 +177,25 @@ def test_a_first_compile_leaves_a_stage_to_a_helper_process(tmp_path):
     assert new["stage_misses"] == 0 and new["marked"] and new["normals"] == cold["normals"]
     assert len(new["notices"]) == 1 and "two processes" not in new["notices"][0]
     assert "two processes" in cold["notices"][0]
+
+
+def test_the_compiled_marker_belongs_to_one_install_of_the_sources(tmp_path, monkeypatch):
+    """Numba caches a kernel per folder of its source file, so the same kernel of another install
+    (a wheel in site-packages beside an editable checkout, with one cache directory) must not
+    find this one's marker: it would skip the helper and compile everything in one process."""
+    monkeypatch.setattr(numba.config, "CACHE_DIR", str(tmp_path / "cache"))
+
+    def kernel_in(folder):
+        code = compile("def stage(x):\n    return x\n", str(tmp_path / folder / "common.py"), "exec")
+        namespace = {"__name__": "clothsim.solvers.common"}
+        exec(code, namespace)
+        return types.SimpleNamespace(py_func=namespace["stage"])
+
+    signature = ("array(float32, 2d, C)",)
+    marker = kernel_cache.compiled_marker(kernel_in("checkout"), signature)
+    assert marker == kernel_cache.compiled_marker(kernel_in("checkout"), signature)
+    assert marker != kernel_cache.compiled_marker(kernel_in("site-packages"), signature)
+    assert marker.parent == tmp_path / "cache" / "compiled"
 
 
 def test_compile_stages_name_the_substep_kernels_parameters():

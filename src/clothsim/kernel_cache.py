@@ -111,11 +111,18 @@ def configure() -> Path | None:
 def compiled_marker(kernel, types) -> Path | None:
     """The marker file that says `kernel` was compiled for the argument types `types` into the
     current cache directory (None where Numba has no cache directory set: then nothing is
-    marked and every compile is the plain one)."""
+    marked and every compile is the plain one).
+
+    The marker is keyed by the folder of the kernel's source file too, as Numba's cache is (a
+    subfolder per source folder): two installs of the same sources, an editable checkout and a
+    wheel in site-packages, share a cache directory but not each other's kernels. Keyed by the
+    types alone, the wheel's first run found the checkout's marker and compiled everything in
+    one process (README command 1 after the tests had run in a clone: 204 s instead of 92)."""
     if not numba.config.CACHE_DIR:
         return None
     name = f"{kernel.py_func.__module__}.{kernel.py_func.__qualname__}"
-    key = hashlib.sha256(str(types).encode()).hexdigest()[:16]
+    folder = os.path.dirname(os.path.abspath(inspect.getfile(kernel.py_func)))
+    key = hashlib.sha256(f"{folder}\0{types}".encode()).hexdigest()[:16]
     return Path(numba.config.CACHE_DIR) / "compiled" / f"{name}-{key}"
 
 
